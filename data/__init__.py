@@ -1,0 +1,1 @@
+"""Data: the report's on-disk format, loading, channels, targets and augmentation."""

@@ -1,0 +1,326 @@
+"""The report's on-disk sample format: constants, CSV labels, depth and RGB files.
+
+Coordinate convention, used everywhere in the project: ``(row, col)``, 0-based
+pixels, float; an invisible corner is the row ``(nan, nan)``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+# --- constants (the one place for each) -------------------------------------
+FRAME_SHAPE = (480, 640)  # Xtion frame, rows x cols
+COLORS = ("red", "green", "yellow", "blue")  # fixed label order of the tapes
+EXTRA_CORNER = re.compile(r"^corner([5-9]|[1-9][0-9]+)$")  # corner5, corner6, ...
+CANVAS = 495  # side of the report's padded square input
+MAX_PIXELS = 4096 * 4096  # images above this are refused before decoding
+DEPTH_SUFFIXES = (".tif", ".tiff", ".png", ".npy")
+
+
+class DatasetError(Exception):
+    """A dataset file is missing, unreadable or malformed; the message names it."""
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """Crop window of a full camera frame, in frame pixels."""
+
+    top: int = 88
+    left: int = 72
+    height: int = 304
+    width: int = 496
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.height, self.width)
+
+    @classmethod
+    def parse(cls, text: str | None) -> "CropBox | None":
+        """Parse ``top,left,height,width``; ``none`` means no crop at all."""
+        if text is None or str(text).lower() == "none":
+            return None
+        parts = str(text).split(",")
+        if len(parts) != 4 or not all(p.strip().lstrip("-").isdigit() for p in parts):
+            raise ValueError(f"--crop expects top,left,height,width (4 integers), got {text!r}")
+        top, left, height, width = (int(p) for p in parts)
+        if top < 0 or left < 0 or height <= 0 or width <= 0:
+            raise ValueError(f"--crop values must be non-negative with positive size, got {text!r}")
+        return cls(top, left, height, width)
+
+    def __str__(self) -> str:
+        return f"{self.top},{self.left},{self.height},{self.width}"
+
+
+DEFAULT_CROP = CropBox()
+CROP_SHAPE = DEFAULT_CROP.shape
+
+
+def natural_key(text: str) -> list:
+    """Sort key putting image2 before image10."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)]
+
+
+# --- CSV labels ---------------------------------------------------------------
+_INVISIBLE = {("0", "0"), ("-1", "-1"), ("-", "-")}
+
+
+def corner_names(extra: int = 0) -> list[str]:
+    """Names in label order: the four tape colours, then corner5, corner6, ..."""
+    return list(COLORS) + [f"corner{k}" for k in range(5, 5 + extra)]
+
+
+def _name_order(name: str) -> int:
+    if name in COLORS:
+        return COLORS.index(name)
+    return int(name[len("corner"):]) - 1
+
+
+def parse_corners_csv(text: str, path: str | os.PathLike = "<csv>",
+                      shape: Sequence[int] | None = CROP_SHAPE) -> tuple[list[str], np.ndarray]:
+    """Parse a label CSV; return the names and an (N, 2) float array of (row, col).
+
+    The four colours are required (in any order); ``cornerK`` rows are optional
+    extra corners. Invisible corners are NaN. ``shape`` bounds the coordinates.
+    """
+    text = text.lstrip("\ufeff")
+    rows: dict[str, tuple[float, float]] = {}
+    for lineno, line in enumerate(io.StringIO(text, newline=None), start=1):
+        line = line.strip()
+        if not line:
+            continue
+        fields = [f.strip() for f in next(csv.reader([line]))]
+        where = f"{path}:{lineno}"
+        if len(fields) != 3:
+            raise DatasetError(f"{where}: expected 3 columns color,row,col, got {len(fields)}: {line!r}")
+        name, r, c = fields
+        name = name.lower()
+        if name not in COLORS and not EXTRA_CORNER.match(name):
+            if lineno == 1 and not _is_number(r) and r not in ("-",):
+                raise DatasetError(f"{where}: header lines are not allowed (found {line!r})")
+            raise DatasetError(f"{where}: unknown corner name {fields[0]!r}; expected one of "
+                               f"{', '.join(COLORS)} or cornerK (K >= 5)")
+        if name in rows:
+            raise DatasetError(f"{where}: corner {name!r} appears twice")
+        if (r, c) in _INVISIBLE:
+            rows[name] = (math.nan, math.nan)
+            continue
+        if not (_is_number(r) and _is_number(c)):
+            raise DatasetError(f"{where}: row and col must be numbers (or 0,0 / -1,-1 / -,- for invisible), "
+                               f"got {r!r},{c!r}")
+        rv, cv = float(r), float(c)
+        if not (math.isfinite(rv) and math.isfinite(cv)):
+            raise DatasetError(f"{where}: coordinates must be finite, got {r!r},{c!r}")
+        if shape is not None and not (0 <= rv < shape[0] and 0 <= cv < shape[1]):
+            raise DatasetError(f"{where}: point ({r}, {c}) lies outside the {shape[0]}x{shape[1]} image")
+        rows[name] = (rv, cv)
+    missing = [c for c in COLORS if c not in rows]
+    if missing:
+        raise DatasetError(f"{path}: missing row for {', '.join(missing)} (each of {', '.join(COLORS)} is required)")
+    names = sorted(rows, key=_name_order)
+    pts = np.array([rows[n] for n in names], dtype=np.float64).reshape(-1, 2)
+    return names, pts
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def read_corners_csv(path: str | os.PathLike, shape: Sequence[int] | None = CROP_SHAPE) -> tuple[list[str], np.ndarray]:
+    """Read a label CSV file (see :func:`parse_corners_csv`)."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read label file ({e.strerror or e})") from e
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: label file is not UTF-8 text (byte {e.start})") from e
+    if "\x00" in text:
+        raise DatasetError(f"{path}: label file contains NUL bytes; not a CSV")
+    return parse_corners_csv(text, path, shape)
+
+
+def format_corners_csv(points: np.ndarray, names: Iterable[str] | None = None) -> str:
+    """CSV text for (N, 2) points; NaN rows are written ``0,0`` as the original did."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    names = list(names) if names is not None else corner_names(max(0, len(points) - 4))
+    lines = []
+    for name, (r, c) in zip(names, points):
+        if not (np.isfinite(r) and np.isfinite(c)):
+            lines.append(f"{name},0,0")
+        else:
+            lines.append(f"{name},{_fmt(r)},{_fmt(c)}")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v: float) -> str:
+    v = round(float(v), 2)
+    return str(int(v)) if v == int(v) else f"{v:.2f}".rstrip("0")
+
+
+def write_corners_csv(path: str | os.PathLike, points: np.ndarray, names: Iterable[str] | None = None) -> None:
+    """Write a label CSV atomically."""
+    atomic_write_bytes(path, format_corners_csv(points, names).encode())
+
+
+# --- images -------------------------------------------------------------------
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write to a temporary file in the same folder, fsync, then rename over ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _check_pixels(path, shape) -> None:
+    n = 1
+    for s in shape:
+        n *= int(s)
+    if n > MAX_PIXELS * 4:
+        raise DatasetError(f"{path}: image of shape {tuple(shape)} exceeds the size limit "
+                           f"({MAX_PIXELS} pixels); refusing to decode it")
+
+
+def read_raw_array(path: str | os.PathLike) -> np.ndarray:
+    """Decode a TIFF, PNG or .npy file to a numpy array, refusing huge images first."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: file not found")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read ({e.strerror or e})") from e
+    try:
+        if head.startswith(b"\x93NUMPY"):
+            arr = np.load(path, mmap_mode="r", allow_pickle=False)
+            _check_pixels(path, arr.shape)
+            return np.array(arr)
+        if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+            import tifffile
+
+            with tifffile.TiffFile(path) as tif:
+                if not tif.pages:
+                    raise DatasetError(f"{path}: TIFF has no image")
+                _check_pixels(path, tif.pages[0].shape)
+                return tif.pages[0].asarray()
+        from PIL import Image
+
+        Image.MAX_IMAGE_PIXELS = MAX_PIXELS
+        with Image.open(path) as im:
+            _check_pixels(path, (im.height, im.width, len(im.getbands())))
+            if im.mode in ("I;16", "I;16B", "I;16L"):
+                return np.array(im, dtype=np.uint16)
+            if im.mode == "P":
+                im = im.convert("RGB")
+            return np.array(im)
+    except DatasetError:
+        raise
+    except Exception as e:  # decoders raise many types; all mean "unreadable"
+        raise DatasetError(f"{path}: cannot decode image ({type(e).__name__}: {e})") from e
+
+
+def depth_to_metres(arr: np.ndarray, path: str | os.PathLike = "<depth>") -> np.ndarray:
+    """Depth in metres (float32) with 0 where there is no reading.
+
+    uint16 is millimetres with 0 = no reading (software registration); float32
+    or float64 is metres with NaN, inf or <= 0 = no reading (hardware registration).
+    """
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim != 2:
+        raise DatasetError(f"{path}: depth must be a single-channel 2-D image, got shape {arr.shape}")
+    if arr.shape[0] < 2 or arr.shape[1] < 2:
+        raise DatasetError(f"{path}: depth image of shape {arr.shape} is too small")
+    if arr.dtype == np.uint16:
+        out = arr.astype(np.float32) / 1000.0
+    elif arr.dtype in (np.float32, np.float64):
+        out = arr.astype(np.float32)
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(out) | (out <= 0) | (out > 1e4)
+        out[bad] = 0.0
+    else:
+        raise DatasetError(f"{path}: unsupported depth dtype {arr.dtype}; expected uint16 millimetres "
+                           f"or float32/float64 metres")
+    return out
+
+
+def crop_frame(arr: np.ndarray, crop: CropBox | None, path: str | os.PathLike = "<image>") -> np.ndarray:
+    """Crop a full frame with ``crop``; an image already of the crop's size passes through."""
+    if crop is None:
+        return arr
+    h, w = arr.shape[:2]
+    if (h, w) == crop.shape:
+        return arr
+    if h >= crop.top + crop.height and w >= crop.left + crop.width and (h, w) == FRAME_SHAPE:
+        return arr[crop.top:crop.top + crop.height, crop.left:crop.left + crop.width]
+    if h >= crop.top + crop.height and w >= crop.left + crop.width and (h, w) != FRAME_SHAPE:
+        raise DatasetError(f"{path}: image is {h}x{w}; expected a {FRAME_SHAPE[0]}x{FRAME_SHAPE[1]} frame "
+                           f"or a {crop.height}x{crop.width} crop (use --crop none for other sizes)")
+    raise DatasetError(f"{path}: image is {h}x{w}, smaller than the crop box {crop} "
+                       f"(expected {FRAME_SHAPE[0]}x{FRAME_SHAPE[1]} or {crop.height}x{crop.width})")
+
+
+def read_depth(path: str | os.PathLike, crop: CropBox | None = DEFAULT_CROP) -> np.ndarray:
+    """Read a depth file, crop it, and return metres (float32, 0 = no reading)."""
+    arr = read_raw_array(path)
+    depth = crop_frame(depth_to_metres(arr, path), crop, path)
+    if not np.any(depth > 0):
+        raise DatasetError(f"{path}: depth image has no valid pixel")
+    return np.ascontiguousarray(depth)
+
+
+def read_rgb(path: str | os.PathLike, crop: CropBox | None = DEFAULT_CROP) -> np.ndarray:
+    """Read an RGB image (uint8, HxWx3), cropped like the depth."""
+    arr = read_raw_array(path)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4):
+        raise DatasetError(f"{path}: RGB image must be HxWx3, got shape {arr.shape}")
+    if arr.dtype == np.uint16:
+        arr = (arr >> 8).astype(np.uint8)
+    if arr.dtype != np.uint8:
+        raise DatasetError(f"{path}: RGB image must be 8-bit, got {arr.dtype}")
+    return np.ascontiguousarray(crop_frame(arr[:, :, :3], crop, path))
+
+
+def write_depth_tif(path: str | os.PathLike, depth_m: np.ndarray, fmt: str = "uint16") -> None:
+    """Write depth in metres as uint16 mm (0 = none) or float32 m (NaN = none) TIFF, atomically."""
+    import tifffile
+
+    if fmt == "uint16":
+        mm = np.round(np.nan_to_num(depth_m, nan=0.0) * 1000.0)
+        arr = np.clip(mm, 0, 65535).astype(np.uint16)
+    elif fmt == "float":
+        arr = depth_m.astype(np.float32).copy()
+        arr[~(arr > 0)] = np.nan
+    else:
+        raise ValueError(f"unknown depth format {fmt!r}")
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, arr)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write an RGB uint8 image as PNG, atomically."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG")
+    atomic_write_bytes(path, buf.getvalue())

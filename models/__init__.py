@@ -1,0 +1,1 @@
+"""Models: the stacked hourglass network."""

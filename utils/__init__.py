@@ -1,0 +1,1 @@
+"""Utilities: metrics, training loop, checkpoints, pictures."""
