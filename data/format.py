@@ -11,9 +11,9 @@ import io
 import math
 import os
 import re
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -44,7 +44,7 @@ class CropBox:
         return (self.height, self.width)
 
     @classmethod
-    def parse(cls, text: str | None) -> "CropBox | None":
+    def parse(cls, text: str | None) -> CropBox | None:
         """Parse ``top,left,height,width``; ``none`` means no crop at all."""
         if text is None or str(text).lower() == "none":
             return None
@@ -317,10 +317,10 @@ def write_depth_tif(path: str | os.PathLike, depth_m: np.ndarray, fmt: str = "ui
     atomic_write_bytes(path, buf.getvalue())
 
 
-def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write an RGB uint8 image as PNG, atomically."""
+def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray, *, compress_level: int = 6) -> None:
+    """Write an RGB uint8 image as PNG, atomically (``compress_level`` 0..9, zlib's speed/size trade)."""
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG")
+    Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG", compress_level=compress_level)
     atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,158 @@
+"""Samples of a dataset split: files -> (input channels, target heatmap, corners).
+
+Randomness comes from a generator seeded by (seed, epoch, index), so a sample's
+augmentation does not depend on the number of workers or on resuming.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from data import transforms as T
+from data.channels import make_channels
+from data.format import CANVAS, CropBox, DatasetError, natural_key, read_corners_csv, read_depth, read_rgb
+from utils.targets import gaussian_heatmap
+
+DEPTH_NAMES = ("{}.tif", "{}.tiff", "{}.npy", "{}_depth.tif", "{}_depth.png", "{}_depth.npy")
+RGB_NAMES = ("{}.png", "{}_rgb.png")
+
+
+@dataclass(frozen=True)
+class SampleFiles:
+    name: str
+    csv: Path
+    depth: Path | None
+    rgb: Path | None
+
+
+def list_samples(split_dir: str | os.PathLike) -> list[SampleFiles]:
+    """The samples of a split folder, matched by stem, in natural order."""
+    d = Path(split_dir)
+    if not d.is_dir():
+        raise DatasetError(f"{d}: dataset folder not found")
+    out = []
+    for csv in sorted(d.glob("*.csv"), key=lambda p: natural_key(p.name)):
+        stem = csv.stem
+        depth = next((d / n.format(stem) for n in DEPTH_NAMES if (d / n.format(stem)).is_file()), None)
+        rgb = next((d / n.format(stem) for n in RGB_NAMES if (d / n.format(stem)).is_file()), None)
+        out.append(SampleFiles(stem, csv, depth, rgb))
+    if not out:
+        raise DatasetError(f"{d}: no samples (imageN.csv with imageN.tif / imageN.png) found")
+    return out
+
+
+def normalise_depth(depth_m: np.ndarray) -> np.ndarray:
+    """Divide by the maximum valid depth, as the report does; invalid pixels stay 0."""
+    return (depth_m / float(depth_m.max())).astype(np.float32)
+
+
+@dataclass
+class DataConfig:
+    crop: CropBox | None
+    input_size: int = CANVAS
+    sigma: float = 7.0
+    channels: str = "dec"
+    depth: bool = True
+    augment: bool = False
+    rotate: float = 0.0
+    seed: int = 0
+
+
+def augment(image: np.ndarray, corners: np.ndarray, rng: np.random.Generator, rotate_deg: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """The report's training augmentation: flip, 80% crop rescaled, optional rotation."""
+    if rng.random() < 0.5:
+        image, corners = T.hflip(image, corners)
+    if rng.random() < 0.5:
+        h, w = image.shape[:2]
+        ch, cw = int(round(0.8 * h)), int(round(0.8 * w))
+        top, left = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        image, corners = T.crop_rescale(image, corners, top, left, ch, cw)
+    if rotate_deg > 0:
+        image, corners = T.rotate(image, corners, float(rng.uniform(-rotate_deg, rotate_deg)))
+    return image, corners
+
+
+class CornerDataset(Dataset):
+    """One split folder in the report's layout."""
+
+    def __init__(self, split_dir: str | os.PathLike, cfg: DataConfig, max_samples: int = 0,
+                 skip_bad: bool = False):
+        self.split_dir = Path(split_dir)
+        self.cfg = cfg
+        self.files = list_samples(split_dir)
+        if max_samples:
+            self.files = self.files[:max_samples]
+        self.epoch = 0
+        self.skip_bad = skip_bad
+        for f in self.files:
+            if cfg.depth and f.depth is None:
+                raise DatasetError(f"{f.csv}: no depth file for this sample (looked for {f.name}.tif/.npy)")
+            if not cfg.depth and f.rgb is None:
+                raise DatasetError(f"{f.csv}: no RGB file for this sample (looked for {f.name}.png)")
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def load(self, idx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Raw cropped sample: image (depth in [0,1] HxW, or RGB HxWx3 in [0,1]), corners, RGB uint8."""
+        f = self.files[idx]
+        rgb = None
+        if self.cfg.depth:
+            image = normalise_depth(read_depth(f.depth, self.cfg.crop))
+        else:
+            rgb = read_rgb(f.rgb, self.cfg.crop)
+            image = rgb.astype(np.float32) / 255.0
+        _, corners = read_corners_csv(f.csv, shape=image.shape[:2])
+        return image, corners, rgb
+
+    def __getitem__(self, idx: int) -> dict:
+        cfg = self.cfg
+        image, corners, _ = self.load(idx)
+        if cfg.augment:
+            rng = np.random.default_rng([cfg.seed, self.epoch, idx])
+            image, corners = augment(image, corners, rng, cfg.rotate)
+        if cfg.depth:
+            chans = make_channels(image if image.ndim == 2 else image[:, :, 0], cfg.channels)
+        else:
+            chans = image if image.ndim == 3 else image[:, :, None]
+        chans, corners = T.trim_excess(chans, corners)
+        geom = T.letterbox_geometry(chans.shape[:2], cfg.input_size)
+        x = T.letterbox(chans.astype(np.float32), geom)
+        target = gaussian_heatmap(geom.to_input(corners), (geom.size, geom.size), cfg.sigma * geom.scale)
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1))),
+            "target": torch.from_numpy(target)[None],
+            "corners": torch.from_numpy(corners.astype(np.float32)),
+            "geom": torch.from_numpy(geom.as_array()),
+            "index": idx,
+        }
+
+
+def collate(batch: list[dict]) -> dict:
+    """Stack a batch; corner lists are padded with NaN rows to the longest."""
+    k = max(b["corners"].shape[0] for b in batch)
+    corners = torch.full((len(batch), k, 2), float("nan"))
+    for i, b in enumerate(batch):
+        corners[i, : b["corners"].shape[0]] = b["corners"]
+    return {
+        "image": torch.stack([b["image"] for b in batch]),
+        "target": torch.stack([b["target"] for b in batch]),
+        "corners": corners,
+        "geom": torch.stack([b["geom"] for b in batch]),
+        "index": torch.tensor([b["index"] for b in batch]),
+    }
+
+
+def warn(msg: str) -> None:
+    warnings.warn(msg, stacklevel=2)

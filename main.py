@@ -1,0 +1,44 @@
+"""Corner detection of deformable fabric: `python main.py` trains, `--train False --ckpt PATH` evaluates."""
+
+from __future__ import annotations
+
+import sys
+
+from data.format import DatasetError
+from utils.checkpoint import CheckpointError
+from utils.config import parse_config
+
+EXIT_BAD_INPUT = 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg, given = parse_config(argv)
+    try:
+        if cfg.train:
+            from utils.train import fit
+
+            fit(cfg, given)
+        else:
+            from utils.evaluate import run_evaluation
+
+            run_evaluation(cfg, given)
+    except (DatasetError, CheckpointError, FloatingPointError, RuntimeError, OSError) as e:
+        if cfg.debug:
+            raise
+        if isinstance(e, RuntimeError) and not _is_user_error(e):
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _is_user_error(e: RuntimeError) -> bool:
+    msg = str(e)
+    return msg.startswith("--") or "requested but no CUDA" in msg
+
+
+if __name__ == "__main__":
+    sys.exit(main())

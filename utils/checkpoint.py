@@ -1,0 +1,94 @@
+"""Checkpoints: written atomically, loaded safely (``weights_only``) onto any device."""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import zipfile
+from pathlib import Path
+
+import torch
+
+from data.format import atomic_write_bytes
+
+FORMAT_VERSION = 1
+
+
+class CheckpointError(Exception):
+    """A checkpoint is missing, truncated, unsafe, foreign or does not match the model."""
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
+    """Serialise ``payload`` and replace ``path`` atomically (temp file, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save({"format_version": FORMAT_VERSION, **payload}, buf)
+    if os.environ.get("CORNERS_SLOW_CKPT_WRITE"):  # test hook: widen the window of a write
+        import time
+
+        data = buf.getvalue()
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        with open(tmp, "wb") as f:
+            half = len(data) // 2
+            f.write(data[:half])
+            f.flush()
+            time.sleep(float(os.environ["CORNERS_SLOW_CKPT_WRITE"]))
+            f.write(data[half:])
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        return
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """Load a checkpoint file on the CPU with ``weights_only=True``; clear errors otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: checkpoint is empty")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(f"{path}: refused: the file holds objects other than tensors and plain "
+                              f"data, which could run code when loaded ({str(e).splitlines()[0][:200]})") from e
+    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or foreign file: "
+                              f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from e
+    except Exception as e:  # torch raises assorted types for corrupt archives
+        raise CheckpointError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path}: checkpoint is a {type(obj).__name__}, expected a dict")
+    return obj
+
+
+def check_config(path: str | os.PathLike, stored: dict, requested: dict, given: set[str]) -> None:
+    """Raise if a setting the user gave explicitly differs from the checkpoint's."""
+    for k, v in requested.items():
+        if k in given and k in stored and stored[k] != v:
+            raise CheckpointError(f"{path}: checkpoint was trained with --{k} {stored[k]}, "
+                                  f"but --{k} {v} was requested")
+
+
+def load_model_state(model: torch.nn.Module, path: str | os.PathLike, state: dict) -> None:
+    """Load weights (stored float16 weights become float32) and name what does not fit."""
+    own = model.state_dict()
+    state = {k: (v.to(own[k].dtype) if k in own and v.is_floating_point() else v) for k, v in state.items()}
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    wrong = [k for k in own if k in state and own[k].shape != state[k].shape]
+    if missing or unexpected or wrong:
+        parts = []
+        if wrong:
+            k = wrong[0]
+            parts.append(f"{len(wrong)} tensors differ in shape (e.g. {k}: checkpoint "
+                         f"{tuple(state[k].shape)}, model {tuple(own[k].shape)})")
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+        raise CheckpointError(f"{path}: weights do not match the model: " + "; ".join(parts))
+    model.load_state_dict(state)

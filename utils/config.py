@@ -1,0 +1,163 @@
+"""One typed configuration for a run, its command-line flags, and what a checkpoint stores.
+
+Every constant of the method (crop box, sigma, match radius, ...) has its default here
+and is exposed as a flag; a checkpoint keeps the model and data parts so it alone
+rebuilds its model and preprocessing.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass, fields
+
+from data.format import CANVAS, DEFAULT_CROP
+
+MODEL_KEYS = ("channels", "depth", "stacks", "blocks", "features", "joints")
+DATA_KEYS = ("crop", "input_size", "sigma", "channels", "depth")
+
+
+@dataclass
+class Config:
+    # data
+    data_dir: str = "data/"
+    depth: bool = True
+    channels: str = "dec"
+    crop: str = str(DEFAULT_CROP)
+    input_size: int = CANVAS
+    sigma: float = 7.0
+    rotate: float = 0.0
+    augment: bool = True
+    workers: int = 0
+    max_samples: int = 0
+    # model
+    stacks: int = 2
+    blocks: int = 1
+    features: int = 256
+    joints: int = 1
+    pretrained: str = ""
+    # training
+    train: bool = True
+    num_epochs: int = 200
+    batch_size: int = 1
+    lr: float = 5e-4
+    lr_step: int = 30
+    lr_gamma: float = 0.1
+    stack_loss: str = "all"
+    seed: int = 0
+    ckpt: str = ""
+    finetune: bool = False
+    ckpt_dir: str = "checkpoints/"
+    log_dir: str = "logs/"
+    log_images: bool = True
+    # evaluation
+    val_data: bool = True
+    save_imgs: bool = False
+    output_dir: str = "output/"
+    min_distance: float = 19.0
+    peak_threshold: float = 0.1
+    match_px: float = 8.0
+    # runtime
+    device: str = "auto"
+    precision: str = "auto"
+    debug: bool = False
+
+    def model_config(self) -> dict:
+        return {k: getattr(self, k) for k in MODEL_KEYS}
+
+    def data_config(self) -> dict:
+        return {k: getattr(self, k) for k in DATA_KEYS}
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def str2bool(v: str | bool) -> bool:
+    """argparse type for True/False/yes/no/1/0."""
+    if isinstance(v, bool):
+        return v
+    s = str(v).strip().lower()
+    if s in ("true", "yes", "y", "1", "t", "on"):
+        return True
+    if s in ("false", "no", "n", "0", "f", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected a boolean (True/False/yes/no/1/0), got {v!r}")
+
+
+HELP = {
+    "data_dir": "folder holding train_dataset/ and val_dataset/",
+    "depth": "True: read depth (imageN.tif); False: read the RGB image (imageN.png)",
+    "channels": "input channels from depth: dec (depth/edges/contours), depth (3 copies), "
+                "conv (learned 1x1 convolution from 1 to 3)",
+    "crop": "crop box of full 480x640 frames, top,left,height,width; 'none' keeps images as they are",
+    "input_size": "side of the square network input; the 495 canvas is scaled to it",
+    "sigma": "std of the target gaussians, in cropped-frame pixels",
+    "rotate": "random rotation within +-DEG during training (0 = off)",
+    "augment": "flip / crop-and-rescale / rotation augmentation of the training split",
+    "workers": "data loader worker processes",
+    "max_samples": "use only the first N samples of each split (0 = all); for quick runs",
+    "stacks": "number of stacked hourglasses",
+    "blocks": "residual blocks per hourglass stage",
+    "features": "channels inside the hourglass",
+    "joints": "heatmaps per stack before the corner head (16 with --pretrained MPII weights)",
+    "pretrained": "MPII checkpoint in bearpaw/pytorch-pose hg_s2_b1 layout to start from",
+    "train": "True trains, False evaluates --ckpt",
+    "num_epochs": "number of training epochs",
+    "batch_size": "samples per batch",
+    "lr": "RMSprop learning rate",
+    "lr_step": "divide the learning rate by 1/lr_gamma every this many epochs",
+    "lr_gamma": "learning-rate factor at each step",
+    "stack_loss": "all: sum the MSE of every stack's heatmap; last: only the last stack",
+    "seed": "random seed (shuffling, augmentation, initialisation)",
+    "ckpt": "checkpoint: resumed when training (unless --finetune), evaluated with --train False",
+    "finetune": "with --ckpt while training: start from its weights with a fresh optimizer and epoch 0",
+    "ckpt_dir": "where hg_ckpt_{epoch}.pth and best_ckpt/model.pth are written",
+    "log_dir": "TensorBoard log folder",
+    "log_images": "write input/target/prediction images to TensorBoard each epoch",
+    "val_data": "True evaluates the validation split only, False both splits",
+    "save_imgs": "write output/imageN.png: depth | network output | RGB with the top 4 peaks",
+    "output_dir": "folder for --save_imgs pictures",
+    "min_distance": "minimum distance between two peaks, cropped-frame pixels",
+    "peak_threshold": "a peak must reach this fraction of the heatmap's maximum",
+    "match_px": "a peak within this many cropped-frame pixels of a visible corner is a true positive",
+    "device": "auto (CUDA when present), cpu or cuda",
+    "precision": "auto, fp32, bf16 or fp16 (autocast; bf16 uses channels_last on CPU)",
+    "debug": "show full tracebacks",
+}
+
+CHOICES = {
+    "channels": ("dec", "depth", "conv"),
+    "stack_loss": ("all", "last"),
+    "device": ("auto", "cpu", "cuda"),
+    "precision": ("auto", "fp32", "bf16", "fp16"),
+}
+
+
+def build_parser(description: str = "Corner detection of deformable fabric (stacked hourglass)"
+                 ) -> argparse.ArgumentParser:
+    """Parser with one flag per :class:`Config` field."""
+    p = argparse.ArgumentParser(description=description,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in fields(Config):
+        default = f.default
+        kw: dict = {"default": default, "help": HELP.get(f.name, f.name)}
+        if isinstance(default, bool):
+            kw.update(type=str2bool, metavar="BOOL")
+        elif isinstance(default, int):
+            kw["type"] = int
+        elif isinstance(default, float):
+            kw["type"] = float
+        else:
+            kw["type"] = str
+        if f.name in CHOICES:
+            kw["choices"] = CHOICES[f.name]
+        p.add_argument(f"--{f.name}", **kw)
+    return p
+
+
+def parse_config(argv: list[str] | None = None) -> tuple[Config, set[str]]:
+    """Parse flags; also return the names the user set explicitly."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    given = {a.split("=")[0][2:] for a in (argv if argv is not None else __import__("sys").argv[1:])
+             if a.startswith("--")}
+    return Config(**vars(ns)), given

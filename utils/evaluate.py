@@ -1,0 +1,79 @@
+"""Evaluate a checkpoint on the dataset splits; optionally write the output pictures."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from data.format import atomic_write_bytes
+from data.transforms import letterbox_geometry, trim_excess
+from utils.config import Config
+from utils.engine import EvalSettings, evaluate
+from utils.metrics import format_report_line
+from utils.runtime import memory_format, pick_device, resolve_precision
+from utils.setup import load_for_inference, make_dataset, make_loader
+from utils.visualize import heatmap_to_image_frame, output_panel
+
+
+def save_pictures(ds, result, out_dir: str, split: str) -> int:
+    """Write ``out_dir/imageN.png`` (depth | output | RGB with top-4 peaks) for every sample."""
+    import cv2
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    warned = False
+    for i, f in enumerate(ds.files):
+        depth01, corners, rgb = ds.load(i)
+        if ds.cfg.depth and f.rgb is not None:
+            try:
+                from data.format import read_rgb
+
+                rgb = read_rgb(f.rgb, ds.cfg.crop)
+            except Exception as e:  # a broken RGB must not stop the pictures
+                print(f"warning: {f.rgb}: {e}; showing depth instead", file=sys.stderr)
+                rgb = None
+        if rgb is None and not warned:
+            print(f"warning: no RGB image for {f.name} (and maybe others) in {ds.split_dir}; "
+                  f"the third panel shows depth", file=sys.stderr)
+            warned = True
+        if depth01.ndim == 3:
+            depth01 = depth01.mean(axis=2)
+        depth01, corners = trim_excess(depth01, corners)  # the frame the network saw
+        shape = depth01.shape[:2]
+        geom = letterbox_geometry(shape, ds.cfg.input_size)
+        heat = heatmap_to_image_frame(result.heatmaps[i], geom, shape)
+        if rgb is not None:
+            rgb = rgb[:shape[0], :shape[1]]
+        pic = output_panel(depth01, heat, rgb, result.peaks[i][0], corners)
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise OSError(f"could not encode the picture for {f.name}")
+        name = f"{f.name}.png" if split == "val" else f"{split}_{f.name}.png"
+        atomic_write_bytes(out / name, buf.tobytes())
+    return len(ds.files)
+
+
+def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:
+    """Evaluate ``cfg.ckpt`` on the validation split (and the training split with --val_data False)."""
+    if not cfg.ckpt:
+        raise SystemExit("error: --train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)")
+    model, _ = load_for_inference(cfg.ckpt, cfg, given)
+    device = pick_device(cfg.device)
+    precision = resolve_precision(cfg.precision, device)
+    mem = memory_format(precision, device)
+    model = model.to(device).to(memory_format=mem)
+    ev = EvalSettings(cfg.min_distance, cfg.peak_threshold, cfg.match_px)
+    splits = ["val"] if cfg.val_data else ["train", "val"]
+    results = {}
+    for split in splits:
+        ds = make_dataset(cfg, split, train=False)
+        loader = make_loader(ds, cfg, shuffle=False, device=device)
+        res = evaluate(model, loader, device, precision, cfg.stack_loss, ev, keep_heatmaps=cfg.save_imgs,
+                       show_progress=show_progress, mem_format=mem, desc=split)
+        print(f"{split} ({len(ds)} images, precision {precision}):")
+        print(format_report_line(res.summary))
+        results[split] = res.summary
+        if cfg.save_imgs:
+            n = save_pictures(ds, res, cfg.output_dir, split)
+            print(f"wrote {n} pictures to {cfg.output_dir}")
+    return results

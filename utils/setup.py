@@ -1,0 +1,90 @@
+"""Building runs from a configuration: datasets, loaders, model, and checkpoints' configurations."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from data.dataset import CornerDataset, DataConfig, collate
+from data.format import CropBox, DatasetError
+from models.hourglass import StackedHourglass, build_model
+from utils.checkpoint import CheckpointError, check_config, load_model_state, read_checkpoint
+from utils.config import DATA_KEYS, MODEL_KEYS, Config
+
+
+def data_config(cfg: Config, train: bool) -> DataConfig:
+    try:
+        crop = CropBox.parse(cfg.crop)
+    except ValueError as e:
+        raise DatasetError(str(e)) from e
+    return DataConfig(crop=crop, input_size=cfg.input_size, sigma=cfg.sigma, channels=cfg.channels,
+                      depth=cfg.depth, augment=train and cfg.augment, rotate=cfg.rotate, seed=cfg.seed)
+
+
+def split_dir(cfg: Config, split: str) -> Path:
+    root = Path(cfg.data_dir)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: data folder not found (generate one with `bash data/get_dataset.sh` "
+                           f"or pass --data_dir)")
+    d = root / f"{split}_dataset"
+    if not d.is_dir():
+        raise DatasetError(f"{d}: split folder not found (expected {root}/train_dataset and {root}/val_dataset)")
+    return d
+
+
+def make_dataset(cfg: Config, split: str, train: bool) -> CornerDataset:
+    return CornerDataset(split_dir(cfg, split), data_config(cfg, train), max_samples=cfg.max_samples,
+                         skip_bad=getattr(cfg, "skip_bad", False))
+
+
+def make_loader(ds: CornerDataset, cfg: Config, shuffle: bool, device: torch.device,
+                generator: torch.Generator | None = None, sampler=None) -> DataLoader:
+    return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle if sampler is None else False,
+                      sampler=sampler, num_workers=cfg.workers, collate_fn=collate,
+                      pin_memory=device.type == "cuda", generator=generator,
+                      persistent_workers=False)
+
+
+def model_from_config(cfg: Config) -> StackedHourglass:
+    if cfg.pretrained and cfg.joints != 16:
+        cfg.joints = 16
+    return build_model(cfg.model_config())
+
+
+def apply_checkpoint_config(cfg: Config, ckpt_path: str, ckpt: dict, given: set[str]) -> None:
+    """Take the model and data settings a checkpoint was trained with, unless the user set them.
+
+    A model setting the user gave that differs from the checkpoint's is an error.
+    """
+    stored_model = ckpt.get("model_config")
+    if not isinstance(stored_model, dict):
+        raise CheckpointError(f"{ckpt_path}: checkpoint has no model configuration "
+                              f"(not written by this project?)")
+    check_config(ckpt_path, stored_model, cfg.model_config(), given)
+    stored_data = ckpt.get("data_config", {}) or {}
+    for k in MODEL_KEYS:
+        if k in stored_model:
+            setattr(cfg, k, stored_model[k])
+    for k in DATA_KEYS:
+        if k in stored_data and k not in given:
+            setattr(cfg, k, stored_data[k])
+
+
+def load_for_inference(ckpt_path: str, cfg: Config, given: set[str]) -> tuple[StackedHourglass, dict]:
+    """Model with a checkpoint's weights, and the checkpoint; ``cfg`` takes its settings."""
+    ckpt = read_checkpoint(ckpt_path)
+    apply_checkpoint_config(cfg, ckpt_path, ckpt, given)
+    if "model_state_dict" not in ckpt:
+        raise CheckpointError(f"{ckpt_path}: checkpoint has no model_state_dict")
+    model = build_model(cfg.model_config())
+    load_model_state(model, ckpt_path, ckpt["model_state_dict"])
+    return model, ckpt
+
+
+def env_rank() -> tuple[int, int, int]:
+    """(rank, local rank, world size) from torchrun's environment."""
+    return (int(os.environ.get("RANK", 0)), int(os.environ.get("LOCAL_RANK", 0)),
+            int(os.environ.get("WORLD_SIZE", 1)))
