@@ -22,17 +22,26 @@ def main(argv: list[str] | None = None) -> int:
             from utils.evaluate import run_evaluation
 
             run_evaluation(cfg, given)
-    except (DatasetError, CheckpointError, FloatingPointError, RuntimeError, OSError) as e:
+    except (DatasetError, CheckpointError, FloatingPointError, RuntimeError, OSError, ValueError) as e:
         if cfg.debug:
             raise
-        if isinstance(e, RuntimeError) and not _is_user_error(e):
+        if isinstance(e, (RuntimeError, ValueError)) and not _is_user_error(e):
             raise
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
     return 0
+
+
+def one_line(e: BaseException) -> str:
+    """The error's message on one line; a DataLoader worker's re-raised error keeps only its own message."""
+    msg = str(e)
+    if "Original Traceback" in msg:  # torch wraps worker exceptions with the worker's traceback
+        last = msg.strip().splitlines()[-1]
+        msg = last.split(": ", 1)[1] if ": " in last and "Error" in last.split(": ", 1)[0] else last
+    return " ".join(msg.split())
 
 
 def _is_user_error(e: RuntimeError) -> bool:

@@ -7,6 +7,7 @@ augmentation does not depend on the number of workers or on resuming.
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,11 +93,38 @@ class CornerDataset(Dataset):
             self.files = self.files[:max_samples]
         self.epoch = 0
         self.skip_bad = skip_bad
+        self.skipped: list[tuple[SampleFiles, str]] = []
+        if skip_bad:
+            self._drop_bad()
+        else:
+            for f in self.files:
+                self._check_present(f)
+
+    def _check_present(self, f: SampleFiles) -> None:
+        if self.cfg.depth and f.depth is None:
+            raise DatasetError(f"{f.csv}: no depth file for this sample (looked for {f.name}.tif/.npy)")
+        if not self.cfg.depth and f.rgb is None:
+            raise DatasetError(f"{f.csv}: no RGB file for this sample (looked for {f.name}.png)")
+
+    def _drop_bad(self) -> None:
+        """Read every sample once; drop the broken ones with one warning line each, then say how many."""
+        good = []
         for f in self.files:
-            if cfg.depth and f.depth is None:
-                raise DatasetError(f"{f.csv}: no depth file for this sample (looked for {f.name}.tif/.npy)")
-            if not cfg.depth and f.rgb is None:
-                raise DatasetError(f"{f.csv}: no RGB file for this sample (looked for {f.name}.png)")
+            try:
+                self._check_present(f)
+                # Fully decoded, not just the headers: a truncated file must fail here, not hours later.
+                self._load_files(f)
+            except DatasetError as e:
+                self.skipped.append((f, str(e)))
+                print(f"warning: skipping sample {f.name}: {e}", file=sys.stderr)
+                continue
+            good.append(f)
+        if self.skipped:
+            print(f"skipped {len(self.skipped)} bad sample(s) of {len(self.files)} in {self.split_dir}; "
+                  f"using {len(good)}", file=sys.stderr)
+        if not good:
+            raise DatasetError(f"{self.split_dir}: all {len(self.files)} samples are broken (see warnings above)")
+        self.files = good
 
     def __len__(self) -> int:
         return len(self.files)
@@ -106,7 +134,9 @@ class CornerDataset(Dataset):
 
     def load(self, idx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Raw cropped sample: image (depth in [0,1] HxW, or RGB HxWx3 in [0,1]), corners, RGB uint8."""
-        f = self.files[idx]
+        return self._load_files(self.files[idx])
+
+    def _load_files(self, f: SampleFiles) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         rgb = None
         if self.cfg.depth:
             image = normalise_depth(read_depth(f.depth, self.cfg.crop))

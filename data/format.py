@@ -6,11 +6,14 @@ pixels, float; an invisible corner is the row ``(nan, nan)``.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
+import logging
 import math
 import os
 import re
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +26,8 @@ COLORS = ("red", "green", "yellow", "blue")  # fixed label order of the tapes
 EXTRA_CORNER = re.compile(r"^corner([5-9]|[1-9][0-9]+)$")  # corner5, corner6, ...
 CANVAS = 495  # side of the report's padded square input
 MAX_PIXELS = 4096 * 4096  # images above this are refused before decoding
+MAX_LABEL_BYTES = 1 << 20  # a label file is a few short lines; a bigger file is not one
+MAX_EXTRA_NAME = 16  # longest accepted cornerK name (int() of a huge K would fail or be slow)
 DEPTH_SUFFIXES = (".tif", ".tiff", ".png", ".npy")
 
 
@@ -97,13 +102,16 @@ def parse_corners_csv(text: str, path: str | os.PathLike = "<csv>",
         line = line.strip()
         if not line:
             continue
-        fields = [f.strip() for f in next(csv.reader([line]))]
         where = f"{path}:{lineno}"
+        try:
+            fields = [f.strip() for f in next(csv.reader([line]))]
+        except csv.Error as e:  # e.g. a field over the csv module's size limit
+            raise DatasetError(f"{where}: malformed CSV line ({e})") from e
         if len(fields) != 3:
             raise DatasetError(f"{where}: expected 3 columns color,row,col, got {len(fields)}: {line!r}")
         name, r, c = fields
         name = name.lower()
-        if name not in COLORS and not EXTRA_CORNER.match(name):
+        if name not in COLORS and not (EXTRA_CORNER.match(name) and len(name) <= MAX_EXTRA_NAME):
             if lineno == 1 and not _is_number(r) and r not in ("-",):
                 raise DatasetError(f"{where}: header lines are not allowed (found {line!r})")
             raise DatasetError(f"{where}: unknown corner name {fields[0]!r}; expected one of "
@@ -141,13 +149,18 @@ def _is_number(s: str) -> bool:
 def read_corners_csv(path: str | os.PathLike, shape: Sequence[int] | None = CROP_SHAPE) -> tuple[list[str], np.ndarray]:
     """Read a label CSV file (see :func:`parse_corners_csv`)."""
     try:
-        raw = Path(path).read_bytes()
+        with open(path, "rb") as f:
+            raw = f.read(MAX_LABEL_BYTES + 1)  # bounded: never slurp a huge file by mistake
     except OSError as e:
         raise DatasetError(f"{path}: cannot read label file ({e.strerror or e})") from e
+    if len(raw) > MAX_LABEL_BYTES:
+        raise DatasetError(f"{path}: label file is larger than {MAX_LABEL_BYTES} bytes; not a corner CSV")
+    # Windows tools may save UTF-16 with a byte-order mark; UTF-8 (with or without BOM) is the norm.
+    enc = "utf-16" if raw[:2] in (b"\xff\xfe", b"\xfe\xff") else "utf-8"
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode(enc)
     except UnicodeDecodeError as e:
-        raise DatasetError(f"{path}: label file is not UTF-8 text (byte {e.start})") from e
+        raise DatasetError(f"{path}: label file is not {enc.upper()} text (byte {e.start})") from e
     if "\x00" in text:
         raise DatasetError(f"{path}: label file contains NUL bytes; not a CSV")
     return parse_corners_csv(text, path, shape)
@@ -181,20 +194,67 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write to a temporary file in the same folder, fsync, then rename over ``path``."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:  # disk full, folder removed, Ctrl-C: leave no partial temp file behind
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(e, OSError):
+            raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}") from e
+        raise
 
 
 def _check_pixels(path, shape) -> None:
-    n = 1
-    for s in shape:
-        n *= int(s)
-    if n > MAX_PIXELS * 4:
-        raise DatasetError(f"{path}: image of shape {tuple(shape)} exceeds the size limit "
+    shape = tuple(int(s) for s in shape)
+    n = math.prod(shape)
+    plane = math.prod(shape[:2]) if len(shape) >= 2 else n
+    # The plane and the element count are both bounded: a 3-D header of small planes can still be huge.
+    if plane > MAX_PIXELS or n > MAX_PIXELS * 4:
+        raise DatasetError(f"{path}: image of shape {shape} exceeds the size limit "
                            f"({MAX_PIXELS} pixels); refusing to decode it")
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    """A .npy array; the header's shape and the file's length are checked before any data is read."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            shape, dtype = None, None  # newer header versions: np.load validates them below
+        offset = f.tell()
+    if shape is not None:
+        if dtype.hasobject:
+            raise DatasetError(f"{path}: .npy holds Python objects ({dtype}); refusing to unpickle them")
+        _check_pixels(path, shape)
+        need = offset + math.prod(shape) * dtype.itemsize
+        if path.stat().st_size < need:
+            raise DatasetError(f"{path}: .npy file is truncated ({path.stat().st_size} of {need} bytes)")
+    arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    _check_pixels(path, arr.shape)
+    return np.array(arr)
+
+
+def _read_tiff(path: Path) -> np.ndarray:
+    import tifffile
+
+    with tifffile.TiffFile(path) as tif:
+        if not tif.pages:
+            raise DatasetError(f"{path}: TIFF has no image")
+        page = tif.pages[0]
+        _check_pixels(path, page.shape)
+        # tifffile pads missing strip data with zeros; a short file must not pass as a valid image.
+        ends = [o + c for o, c in zip(getattr(page, "dataoffsets", ()), getattr(page, "databytecounts", ()))]
+        if ends and max(ends) > path.stat().st_size:
+            raise DatasetError(f"{path}: TIFF is truncated (image data ends at byte {max(ends)}, "
+                               f"file has {path.stat().st_size})")
+        return page.asarray()
 
 
 def read_raw_array(path: str | os.PathLike) -> np.ndarray:
@@ -207,33 +267,49 @@ def read_raw_array(path: str | os.PathLike) -> np.ndarray:
             head = f.read(8)
     except OSError as e:
         raise DatasetError(f"{path}: cannot read ({e.strerror or e})") from e
+    if not head:
+        raise DatasetError(f"{path}: file is empty")
+    tiff_log = logging.getLogger("tifffile")
+    level = tiff_log.level
     try:
-        if head.startswith(b"\x93NUMPY"):
-            arr = np.load(path, mmap_mode="r", allow_pickle=False)
-            _check_pixels(path, arr.shape)
-            return np.array(arr)
-        if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
-            import tifffile
-
-            with tifffile.TiffFile(path) as tif:
-                if not tif.pages:
-                    raise DatasetError(f"{path}: TIFF has no image")
-                _check_pixels(path, tif.pages[0].shape)
-                return tif.pages[0].asarray()
-        from PIL import Image
-
-        Image.MAX_IMAGE_PIXELS = MAX_PIXELS
-        with Image.open(path) as im:
-            _check_pixels(path, (im.height, im.width, len(im.getbands())))
-            if im.mode in ("I;16", "I;16B", "I;16L"):
-                return np.array(im, dtype=np.uint16)
-            if im.mode == "P":
-                im = im.convert("RGB")
-            return np.array(im)
+        # Decoder warnings (tifffile's log, Pillow's bomb warning) would garble the one-line error.
+        tiff_log.setLevel(logging.CRITICAL)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return _decode(path, head)
     except DatasetError:
         raise
+    except MemoryError as e:
+        raise DatasetError(f"{path}: image too large to decode") from e
     except Exception as e:  # decoders raise many types; all mean "unreadable"
-        raise DatasetError(f"{path}: cannot decode image ({type(e).__name__}: {e})") from e
+        if type(e).__name__ == "DecompressionBombError":  # Pillow's own check of the header's size
+            raise DatasetError(f"{path}: image exceeds the size limit ({MAX_PIXELS} pixels); "
+                               f"refusing to decode it") from e
+        raise DatasetError(f"{path}: cannot decode image ({type(e).__name__}: {' '.join(str(e).split())[:200]})") from e
+    finally:
+        tiff_log.setLevel(level)
+
+
+# Formats a depth or RGB capture comes in; other Pillow plugins (TGA has no magic bytes) would
+# "recognise" random bytes and run exotic decoders.
+_PIL_FORMATS = ("PNG", "JPEG", "BMP", "TIFF", "PPM")
+
+
+def _decode(path: Path, head: bytes) -> np.ndarray:
+    if head.startswith(b"\x93NUMPY"):
+        return _read_npy(path)
+    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return _read_tiff(path)
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = MAX_PIXELS
+    with Image.open(path, formats=_PIL_FORMATS) as im:
+        _check_pixels(path, (im.height, im.width, len(im.getbands())))
+        if im.mode in ("I;16", "I;16B", "I;16L"):
+            return np.array(im, dtype=np.uint16)
+        if im.mode == "P":
+            im = im.convert("RGB")
+        return np.array(im)
 
 
 def depth_to_metres(arr: np.ndarray, path: str | os.PathLike = "<depth>") -> np.ndarray:
@@ -244,6 +320,8 @@ def depth_to_metres(arr: np.ndarray, path: str | os.PathLike = "<depth>") -> np.
     """
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[:, :, 0]
+    if arr.dtype.byteorder not in ("=", "|"):  # big-endian .npy/.tif from other machines
+        arr = arr.astype(arr.dtype.newbyteorder("="))
     if arr.ndim != 2:
         raise DatasetError(f"{path}: depth must be a single-channel 2-D image, got shape {arr.shape}")
     if arr.shape[0] < 2 or arr.shape[1] < 2:
@@ -251,8 +329,8 @@ def depth_to_metres(arr: np.ndarray, path: str | os.PathLike = "<depth>") -> np.
     if arr.dtype == np.uint16:
         out = arr.astype(np.float32) / 1000.0
     elif arr.dtype in (np.float32, np.float64):
-        out = arr.astype(np.float32)
-        with np.errstate(invalid="ignore"):
+        with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 range becomes inf
+            out = arr.astype(np.float32)
             bad = ~np.isfinite(out) | (out <= 0) | (out > 1e4)
         out[bad] = 0.0
     else:

@@ -28,6 +28,9 @@ class SensorParams:
     edge_drop: float = 0.6  # chance an edge pixel reads nothing
     holes: int = 4  # random holes per frame (mean)
     hole_radius: tuple[float, float] = (1.0, 4.0)  # px
+    # frame rows/cols with no reading after depth-to-RGB registration (top, bottom, left, right);
+    # the report's crop exists to cut them (and the paperboard) away
+    border: tuple[int, int, int, int] = (6, 4, 40, 12)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -90,5 +93,10 @@ def apply_sensor(depth: np.ndarray, fx: float, rng: np.random.Generator,
         c = int(rng.integers(0, raw.shape[1]))
         cv2.circle(hole, (c, r), int(round(rng.uniform(*p.hole_radius))), 1, -1)
     drop |= hole.astype(bool) | ~valid
+    t, b, lft, rgt = p.border
+    drop[:t] = True
+    drop[drop.shape[0] - b:] = True
+    drop[:, :lft] = True
+    drop[:, drop.shape[1] - rgt:] = True
     out[drop] = 0.0
     return out.astype(np.float32)

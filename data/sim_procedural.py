@@ -186,7 +186,7 @@ def make_state(kind: str, length: float, width: float, tape: float, rng: np.rand
     elif kind in ("fold1", "fold2"):
         verts[..., 2] = wrinkles(uv, rng, rng.uniform(0.002, 0.005), 2, int(rng.integers(0, 3)))
         lines = []
-        for i in range(1 if kind == "fold1" else 2):
+        for _ in range(1 if kind == "fold1" else 2):
             half = bool(rng.uniform() < 0.35)
             p0, n = _random_fold_line(verts, rng, half)
             verts = fold(verts, p0, n)

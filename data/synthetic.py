@@ -25,9 +25,9 @@ from data.format import (
     COLORS,
     DEFAULT_CROP,
     FRAME_SHAPE,
+    atomic_write_bytes,
     write_corners_csv,
     write_depth_tif,
-    write_rgb_png,
 )
 from data.render import Camera, render, shade_rgb, tape_footprint
 from data.sensor import SensorParams, apply_sensor
@@ -48,18 +48,19 @@ class GenParams:
     min_tape_px: int = 6
     fx: float = 570.0
     fy: float = 570.0
-    cam_height: float = 1.10  # nominal camera height above the table, metres
+    cam_height: float = 1.60  # nominal camera height above the table, metres
     height_jitter: float = 0.03  # uniform +- metres
     tilt_deg: float = 2.5  # sd of the camera tilt about each image axis
-    side_range: tuple[float, float] = (0.35, 0.55)  # towel side lengths, metres
+    length_range: tuple[float, float] = (0.45, 0.55)  # towel's long side, metres
+    width_range: tuple[float, float] = (0.35, 0.42)  # towel's short side, metres
     tape_range: tuple[float, float] = (0.02, 0.03)  # tape side, metres
-    yaw_sd_deg: float = 12.0  # towels lie roughly along the image rows, long side across
+    yaw_sd_deg: float = 6.0  # towels lie roughly along the image rows, long side across
     # where the towel's centre lands, as a fraction of the crop (rows, cols)
     centre_box: tuple[float, float, float, float] = (0.36, 0.64, 0.30, 0.70)
-    state_mix: dict = field(default_factory=lambda: {"flat": 0.14, "fold1": 0.22, "fold2": 0.12,
-                                                     "crumple": 0.52})
+    state_mix: dict = field(default_factory=lambda: {"flat": 0.05, "fold1": 0.30, "fold2": 0.20,
+                                                     "crumple": 0.45})
     physics_spacing: float = 0.02  # physics mesh spacing, metres
-    physics_timestep: float = 0.01
+    physics_timestep: float = 0.02
     procedural_spacing: float = 0.01
     max_attempts: int = 30
 
@@ -129,8 +130,8 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
     kinds = list(params.state_mix)
     probs = np.array([params.state_mix[k] for k in kinds], float)
     kind = str(rng.choice(kinds, p=probs / probs.sum()))
-    a, b = rng.uniform(*params.side_range, size=2)
-    length, width = float(max(a, b)), float(min(a, b))
+    length = float(rng.uniform(*params.length_range))
+    width = float(rng.uniform(*params.width_range))
     tape = float(rng.uniform(*params.tape_range))
     # the camera first, then the towel placed where it projects into the crop
     height = params.cam_height + rng.uniform(-params.height_jitter, params.height_jitter)
@@ -204,7 +205,7 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
     part = out / STATE_DIR / "partial"
     name = f"image{index}"
     write_depth_tif(part / f"{name}.tif", arrays["depth"], params.depth_format)
-    write_rgb_png(part / f"{name}.png", arrays["rgb"], compress_level=1)
+    _write_png_fast(part / f"{name}.png", arrays["rgb"])
     write_corners_csv(part / f"{name}.csv", arrays["labels"])
     dest = out / f"{split}_dataset"
     for ext in (".tif", ".png", ".csv"):
@@ -215,6 +216,16 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
     tmp.write_bytes(rec)
     os.replace(tmp, out / STATE_DIR / "samples" / f"{name}.json")
     return meta
+
+
+def _write_png_fast(path: Path, rgb: np.ndarray) -> None:
+    """RGB PNG at zlib level 1 through OpenCV: about 4x faster than the default writer, same decoded pixels."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def _worker(job: tuple[str, str, int, dict]) -> int:
@@ -328,6 +339,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="uint16 millimetres with 0 = none, or float32 metres with NaN = none")
     ap.add_argument("--min_tape_px", type=int, default=6, help="tape pixels seen in the crop to call a corner visible")
     ap.add_argument("--cam_height", type=float, default=GenParams.cam_height)
+    ap.add_argument("--physics_timestep", type=float, default=GenParams.physics_timestep,
+                    help="MuJoCo timestep, s (0.01 is smoother, about twice as slow)")
     ap.add_argument("--fx", type=float, default=570.0)
     ap.add_argument("--fy", type=float, default=570.0)
     ap.add_argument("--force", action="store_true", help="replace an existing dataset in --out")
@@ -344,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
                      "or use --engine procedural")
     params = GenParams(num=a.num, seed=a.seed, engine=a.engine, val_fraction=a.val_fraction,
                        depth_format=a.depth_format, min_tape_px=a.min_tape_px, fx=a.fx, fy=a.fy,
-                       cam_height=a.cam_height)
+                       cam_height=a.cam_height, physics_timestep=a.physics_timestep)
     generate(a.out, params, workers=a.workers, force=a.force, resume=a.resume, progress=not a.quiet)
     return 0
 

@@ -151,7 +151,8 @@ def map_bearpaw_key(key: str, depth: int = 4) -> str | None:
         return f"stem_res{m.group(1)}.{m.group(2)}.{_map_block(m.group(3))}"
     m = re.match(r"hg\.(\d+)\.hg\.(\d+)\.(\d+)\.(\d+)\.(.*)$", key)
     if m:
-        stack, level, branch, block, rest = (int(m.group(i)) for i in range(1, 5)) + (m.group(5),)
+        stack, level, branch, block = (int(m.group(i)) for i in range(1, 5))
+        rest = m.group(5)
         # bearpaw indexes levels bottom-up (level depth-1 is the outermost)
         prefix = f"stacks.{stack}.hourglass." + "inner." * (depth - 1 - level)
         if branch == 3:
@@ -196,3 +197,35 @@ def load_pretrained(model: StackedHourglass, path: str) -> list[str]:
     missing = [k for k in own if k not in mapped]
     model.load_state_dict(mapped, strict=False)
     return missing
+
+
+# --- inference fast path ----------------------------------------------------------
+def _fold(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> None:
+    """Fold an eval-mode BatchNorm that directly follows ``conv`` into the convolution's weights."""
+    s = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
+    bias = conv.bias.detach() if conv.bias is not None else torch.zeros_like(bn.running_mean)
+    conv.weight.data.mul_(s.view(-1, 1, 1, 1))
+    conv.bias = nn.Parameter((bias - bn.running_mean) * s + bn.bias.detach())
+
+
+@torch.no_grad()
+def fold_batchnorm(model: StackedHourglass) -> StackedHourglass:
+    """Inference copy with every BatchNorm that follows a convolution folded into it (same outputs).
+
+    Pre-activation blocks keep their first BatchNorm (it also feeds the skip); the others
+    (after conv1, conv2, the stem convolution and each head) cost a memory pass each.
+    """
+    import copy
+
+    m = copy.deepcopy(model).eval()
+    for mod in m.modules():
+        if isinstance(mod, Residual):
+            _fold(mod.conv1, mod.bn2)
+            _fold(mod.conv2, mod.bn3)
+            mod.bn2, mod.bn3 = nn.Identity(), nn.Identity()
+    _fold(m.stem_conv, m.stem_bn)
+    m.stem_bn = nn.Identity()
+    for s in m.stacks:
+        _fold(s.fc[0], s.fc[1])
+        s.fc[1] = nn.Identity()
+    return m

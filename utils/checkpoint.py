@@ -30,17 +30,46 @@ def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
 
         data = buf.getvalue()
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        with open(tmp, "wb") as f:
-            half = len(data) // 2
-            f.write(data[:half])
-            f.flush()
-            time.sleep(float(os.environ["CORNERS_SLOW_CKPT_WRITE"]))
-            f.write(data[half:])
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                half = len(data) // 2
+                f.write(data[:half])
+                f.flush()
+                time.sleep(float(os.environ["CORNERS_SLOW_CKPT_WRITE"]))
+                f.write(data[half:])
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return
     atomic_write_bytes(path, buf.getvalue())
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Delete ``.NAME.tmpPID`` files left by killed writers (their PID is gone); return them."""
+    removed = []
+    for p in Path(folder).glob(".*.tmp*"):
+        pid = p.name.rsplit(".tmp", 1)[-1]
+        if not pid.isdigit() or _pid_alive(int(pid)):
+            continue  # a live process may be writing it right now
+        try:
+            p.unlink()
+            removed.append(p)
+        except OSError:
+            pass
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:

@@ -29,6 +29,7 @@ class Config:
     augment: bool = True
     workers: int = 0
     max_samples: int = 0
+    skip_bad: bool = False
     # model
     stacks: int = 2
     blocks: int = 1
@@ -56,6 +57,8 @@ class Config:
     min_distance: float = 19.0
     peak_threshold: float = 0.1
     match_px: float = 8.0
+    f1_px: float = 20.0
+    threshold: float = 0.5
     # runtime
     device: str = "auto"
     precision: str = "auto"
@@ -95,6 +98,8 @@ HELP = {
     "augment": "flip / crop-and-rescale / rotation augmentation of the training split",
     "workers": "data loader worker processes",
     "max_samples": "use only the first N samples of each split (0 = all); for quick runs",
+    "skip_bad": "check every sample before training and skip broken ones (a warning each, a count at "
+                "the end) instead of stopping at the first",
     "stacks": "number of stacked hourglasses",
     "blocks": "residual blocks per hourglass stage",
     "features": "channels inside the hourglass",
@@ -119,6 +124,9 @@ HELP = {
     "min_distance": "minimum distance between two peaks, cropped-frame pixels",
     "peak_threshold": "a peak must reach this fraction of the heatmap's maximum",
     "match_px": "a peak within this many cropped-frame pixels of a visible corner is a true positive",
+    "f1_px": "radius, cropped-frame pixels, of the F1 line's one-to-one peak-corner matching (the ViCoS "
+             "benchmark uses 20 px)",
+    "threshold": "F1 line: a peak counts when its heatmap value reaches this (absolute; targets peak at 1.0)",
     "device": "auto (CUDA when present), cpu or cuda",
     "precision": "auto, fp32, bf16 or fp16 (autocast; bf16 uses channels_last on CPU)",
     "debug": "show full tracebacks",
@@ -141,7 +149,8 @@ def build_parser(description: str = "Corner detection of deformable fabric (stac
         default = f.default
         kw: dict = {"default": default, "help": HELP.get(f.name, f.name)}
         if isinstance(default, bool):
-            kw.update(type=str2bool, metavar="BOOL")
+            # a bare `--debug` / `--skip_bad` means True; `--flag False` still works
+            kw.update(type=str2bool, metavar="BOOL", nargs="?", const=True)
         elif isinstance(default, int):
             kw["type"] = int
         elif isinstance(default, float):

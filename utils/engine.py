@@ -58,8 +58,11 @@ def _to_device(batch: dict, device: torch.device, mem_format: torch.memory_forma
 def train_one_epoch(model: torch.nn.Module, loader, optimizer: torch.optim.Optimizer, device: torch.device,
                     precision: str, stack_loss: str, ev: EvalSettings, epoch: int, scaler=None,
                     mem_format: torch.memory_format = torch.contiguous_format, show_progress: bool = True,
-                    max_grad_norm: float | None = None) -> dict:
-    """Train one epoch; metrics come from the (augmented) training batches, as the original did."""
+                    max_grad_norm: float | None = None, keep_scores: bool = False) -> dict:
+    """Train one epoch; metrics come from the (augmented) training batches, as the original did.
+
+    ``keep_scores`` adds the per-image scores under ``scores`` (to reduce them over processes).
+    """
     model.train()
     total, count, scores = 0.0, 0, []
     bar = tqdm(loader, desc=f"Epoch {epoch}", leave=False, disable=not show_progress, dynamic_ncols=True)
@@ -85,7 +88,10 @@ def train_one_epoch(model: torch.nn.Module, loader, optimizer: torch.optim.Optim
         scores += score_batch(outputs[-1].detach().float().cpu(), batch, ev)
         bar.set_postfix(loss=f"{total / count:.4f}")
     bar.close()
-    return {"loss": total / max(count, 1), "samples": count, **summarize(scores)}
+    out = {"loss": total / max(count, 1), "samples": count, **summarize(scores)}
+    if keep_scores:
+        out["scores"] = scores
+    return out
 
 
 @dataclass
@@ -94,6 +100,7 @@ class EvalResult:
     scores: list[ImageScore] = field(default_factory=list)
     peaks: list = field(default_factory=list)  # per image: (peaks in crop frame, values)
     heatmaps: list = field(default_factory=list)  # per image: last heatmap (input frame), when kept
+    corners: list = field(default_factory=list)  # per image: (K, 2) corners in crop frame, NaN = invisible
 
 
 @torch.no_grad()
@@ -114,6 +121,7 @@ def evaluate(model: torch.nn.Module, loader, device: torch.device, precision: st
         heat = outputs[-1].float().cpu()
         peaks = peaks_in_image_frame(heat, batch["geom"], ev)
         res.peaks += peaks
+        res.corners += [c.numpy() for c in batch["corners"]]
         res.scores += [score_image(pk, c.numpy(), ev.match_px) for (pk, _), c in zip(peaks, batch["corners"])]
         if keep_heatmaps:
             res.heatmaps += [h[0].numpy() for h in heat]

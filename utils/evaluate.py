@@ -9,7 +9,7 @@ from data.format import atomic_write_bytes
 from data.transforms import letterbox_geometry, trim_excess
 from utils.config import Config
 from utils.engine import EvalSettings, evaluate
-from utils.metrics import format_report_line
+from utils.metrics import f1_at, format_f1_line, format_report_line
 from utils.runtime import memory_format, pick_device, resolve_precision
 from utils.setup import load_for_inference, make_dataset, make_loader
 from utils.visualize import heatmap_to_image_frame, output_panel
@@ -72,7 +72,9 @@ def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> 
                        show_progress=show_progress, mem_format=mem, desc=split)
         print(f"{split} ({len(ds)} images, precision {precision}):")
         print(format_report_line(res.summary))
-        results[split] = res.summary
+        f1 = f1_at(res.peaks, res.corners, cfg.threshold, cfg.f1_px)
+        print(format_f1_line(f1, cfg.f1_px, cfg.threshold))
+        results[split] = {**res.summary, **f1}
         if cfg.save_imgs:
             n = save_pictures(ds, res, cfg.output_dir, split)
             print(f"wrote {n} pictures to {cfg.output_dir}")

@@ -142,3 +142,58 @@ def format_report_line(summary: dict) -> str:
     """The original's evaluation log line."""
     p = ", ".join(f"{v:.3f}" for v in precisions(summary))
     return f" * Recall(%): {summary['recall']:.3f}\t * Precision(%):  ({p})"
+
+
+# --- F1 at a pixel radius (the ViCoS towel benchmark's measure) -------------------------
+def f1_counts(peaks: np.ndarray, values: np.ndarray, corners: np.ndarray, threshold: float = 0.5,
+              radius: float = 20.0) -> tuple[int, int, int]:
+    """(TP, FP, FN) of one image: peaks with value >= ``threshold`` matched one-to-one to visible corners.
+
+    Greedy: peaks are taken by value, best first, and each takes the nearest free corner
+    within ``radius`` (inclusive); an unmatched peak is a FP, an unmatched corner a FN.
+    """
+    peaks = np.asarray(peaks, dtype=np.float64).reshape(-1, 2)
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    if len(values) != len(peaks):
+        raise ValueError(f"{len(peaks)} peaks but {len(values)} values")
+    keep = values >= threshold
+    # a stable sort keeps raster order among equal values, as find_peaks ranks them
+    order = np.argsort(-values[keep], kind="stable")
+    tp = match_peaks(peaks[keep][order], corners, radius)
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    n_vis = int(np.isfinite(corners).all(axis=1).sum())
+    n_tp = int(tp.sum())
+    return n_tp, int(len(tp) - n_tp), n_vis - n_tp
+
+
+def f1_at(peaks: list, corners: list, threshold: float = 0.5, radius: float = 20.0) -> dict:
+    """Precision, recall and F1 (percent) from TP/FP/FN summed over a dataset.
+
+    ``peaks`` holds per image ``(coords (P, 2), values (P,))`` as :class:`EvalResult` keeps
+    them; ``corners`` per image ``(K, 2)`` with NaN rows for invisible corners. A ratio
+    with a zero denominator is NaN (no peaks: precision; no corners: recall; neither: F1).
+    """
+    if len(peaks) != len(corners):
+        raise ValueError(f"{len(peaks)} images with peaks but {len(corners)} with corners")
+    tp = fp = fn = 0
+    for (pk, val), c in zip(peaks, corners):
+        a, b, m = f1_counts(pk, val, c, threshold, radius)
+        tp, fp, fn = tp + a, fp + b, fn + m
+    return f1_summary(tp, fp, fn)
+
+
+def f1_summary(tp: int, fp: int, fn: int) -> dict:
+    """Percentages from summed counts; F1 = 2TP / (2TP + FP + FN)."""
+
+    def pct(num: int, den: int) -> float:
+        return 100.0 * num / den if den else float("nan")
+
+    return {"f1_precision": pct(tp, tp + fp), "f1_recall": pct(tp, tp + fn), "f1": pct(2 * tp, 2 * tp + fp + fn),
+            "tp": tp, "fp": fp, "fn": fn}
+
+
+def format_f1_line(f1: dict, radius: float, threshold: float) -> str:
+    """The line printed after the report's: precision, recall and F1 at ``radius`` pixels."""
+    return (f" * F1@{radius:g}px (peaks >= {threshold:g}): Precision(%): {f1['f1_precision']:.3f}"
+            f"\tRecall(%): {f1['f1_recall']:.3f}\tF1(%): {f1['f1']:.3f}"
+            f"\t(TP {f1['tp']}, FP {f1['fp']}, FN {f1['fn']})")

@@ -41,11 +41,22 @@ def make_dataset(cfg: Config, split: str, train: bool) -> CornerDataset:
 
 
 def make_loader(ds: CornerDataset, cfg: Config, shuffle: bool, device: torch.device,
-                generator: torch.Generator | None = None, sampler=None) -> DataLoader:
+                generator: torch.Generator | None = None, sampler=None, train: bool = False) -> DataLoader:
+    # BatchNorm cannot train on a lone sample whose innermost hourglass level is 1x1
+    lone_last = train and cfg.batch_size > 1 and len(ds) % cfg.batch_size == 1 and cfg.input_size < 128
     return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle if sampler is None else False,
                       sampler=sampler, num_workers=cfg.workers, collate_fn=collate,
                       pin_memory=device.type == "cuda", generator=generator,
-                      persistent_workers=False)
+                      persistent_workers=False, drop_last=lone_last)
+
+
+def check_sizes(cfg: Config) -> None:
+    """Refuse settings the network cannot train with, before any work is done."""
+    if cfg.input_size < 64:
+        raise ValueError(f"--input_size {cfg.input_size} is too small: the hourglass pools the input 64 times")
+    if cfg.train and cfg.batch_size == 1 and cfg.input_size < 128:
+        raise ValueError(f"--input_size {cfg.input_size} with --batch_size 1 leaves the innermost hourglass level "
+                         f"at 1x1, which BatchNorm cannot train on; use --input_size >= 128 or --batch_size >= 2")
 
 
 def model_from_config(cfg: Config) -> StackedHourglass:

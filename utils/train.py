@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 import random
+import signal
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -11,12 +16,13 @@ import numpy as np
 import torch
 
 from models.hourglass import load_pretrained
-from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, save_checkpoint
+from utils import distributed as ddp
+from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, remove_stale_temps, save_checkpoint
 from utils.config import Config
 from utils.engine import EvalSettings, evaluate, train_one_epoch
-from utils.metrics import format_report_line, precisions
+from utils.metrics import f1_at, format_f1_line, format_report_line, precisions
 from utils.runtime import memory_format, needs_grad_scaler, pick_device, resolve_precision
-from utils.setup import apply_checkpoint_config, make_dataset, make_loader, model_from_config
+from utils.setup import apply_checkpoint_config, check_sizes, make_dataset, make_loader, model_from_config
 
 
 def seed_everything(seed: int) -> None:
@@ -46,6 +52,54 @@ class CheckpointWriter:
         self.keep = keep
         self.mine: set[Path] = set()
         self.periodic: list[Path] = []
+        self.pending: tuple[dict, bool] | None = None  # an epoch whose files are being written
+        self.last: Path | None = None  # newest complete periodic checkpoint of this run
+        for d in (self.dir, self.dir / "best_ckpt"):
+            remove_stale_temps(d)  # temp files of killed runs; the checkpoints themselves are whole
+
+    def adopt(self, resumed_from: str, start: int) -> None:
+        """Resuming from this folder: its checkpoints before ``start`` and best_ckpt count as this run's."""
+        if Path(resumed_from).resolve().parent not in (self.dir.resolve(), (self.dir / "best_ckpt").resolve()):
+            return
+        found = []
+        for p in self.dir.glob("hg_ckpt_*.pth"):
+            e = p.stem[len("hg_ckpt_"):]
+            if e.isdigit() and int(e) < start:
+                found.append((int(e), p))
+        self.periodic = [p for _, p in sorted(found)]
+        self.mine.update(self.periodic)
+        self.mine.add(self.dir / "best_ckpt" / "model.pth")
+        self.last = self.periodic[-1] if self.periodic else Path(resumed_from)
+
+    def save_epoch(self, payload: dict, improved: bool) -> Path:
+        """Write an epoch's checkpoint, best_ckpt first: a crash between the two then redoes the epoch."""
+        self.pending = (payload, improved)
+        try:
+            if improved:
+                self.save("best_ckpt/model.pth", payload)
+            path = self.save(f"hg_ckpt_{payload['epoch']}.pth", payload, periodic=True)
+        except OSError as e:
+            keep = f"; {self.last} is intact" if self.last else ""
+            raise OSError(f"checkpoint of epoch {payload['epoch']} could not be written ({e}){keep}") from e
+        self.pending, self.last = None, path
+        return path
+
+    def save_on_interrupt(self, resumed_from: str) -> None:
+        """Ctrl-C: finish the last completed epoch's checkpoint if it was being written, and say where it is."""
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this write short
+        try:
+            if self.pending is not None:
+                self.save_epoch(*self.pending)
+            if self.last is not None:
+                print(f"interrupted: the last completed epoch is saved in {self.last}; "
+                      f"resume with --ckpt {self.last}", file=sys.stderr)
+            elif resumed_from:
+                print(f"interrupted before an epoch completed; resume again with --ckpt {resumed_from}",
+                      file=sys.stderr)
+            else:
+                print("interrupted before the first epoch completed; no checkpoint written", file=sys.stderr)
+        finally:
+            signal.signal(signal.SIGINT, old)
 
     def _claim(self, path: Path) -> None:
         if path in self.mine or not path.exists():
@@ -90,16 +144,60 @@ def make_payload(epoch: int, model, optimizer, scheduler, scaler, cfg: Config, l
     }
 
 
+def _tb_guard(fn):
+    """TensorBoard method wrapper: skip when off or broken; keep the first failure in ``self.error``."""
+
+    @functools.wraps(fn)
+    def call(self, *args, **kwargs):
+        if self.w is None or self.error is not None:
+            return None
+        try:
+            self.check_alive()  # before queueing: a write into a removed folder fails in a thread
+            return fn(self, *args, **kwargs)
+        except Exception as e:  # the async event writer re-raises its thread's error here
+            self.error = e
+            return None
+
+    return call
+
+
+def _quiet_writer_threads() -> None:
+    """Keep the event writer thread's traceback off stderr: its error is re-raised (and reported) in fit."""
+    from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
+
+    previous = threading.excepthook
+    if getattr(previous, "_corners_quiet", False):
+        return
+
+    def hook(args):
+        if not isinstance(args.thread, _AsyncWriterThread):
+            previous(args)
+
+    hook._corners_quiet = True
+    threading.excepthook = hook
+
+
 class TensorBoard:
-    """Optional TensorBoard writer; a failure to write stops the run with a clear error."""
+    """Optional TensorBoard writer; a failure to write stops the run with a clear error.
+
+    A write failure (disk full, log folder removed) is kept in ``error`` and the writer goes quiet;
+    ``fit`` saves the epoch's checkpoint first, then stops with that error.
+    """
 
     def __init__(self, log_dir: str, enabled: bool):
         self.w = None
+        self.log_dir = log_dir
+        self.error: Exception | None = None
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.w = SummaryWriter(log_dir=log_dir)
+            try:
+                self.w = SummaryWriter(log_dir=log_dir)
+            except Exception as e:  # tensorboard's gfile raises its own types
+                raise OSError(f"cannot create the TensorBoard log in {log_dir} ({e})") from e
+            _quiet_writer_threads()
 
+    @_tb_guard
     def scalars(self, split: str, m: dict, epoch: int) -> None:
         if self.w is None:
             return
@@ -108,6 +206,7 @@ class TensorBoard:
         for n, v in enumerate(precisions(m), start=1):
             self.w.add_scalar(f"precision{n}/{split}", v, epoch)
 
+    @_tb_guard
     def histograms(self, model, epoch: int) -> None:
         if self.w is None:
             return
@@ -116,6 +215,7 @@ class TensorBoard:
             if p.grad is not None:
                 self.w.add_histogram(f"grad/{name}", p.grad.detach().float().cpu(), epoch)
 
+    @_tb_guard
     def images(self, x: np.ndarray, target: np.ndarray, pred: np.ndarray, epoch: int) -> None:
         if self.w is None:
             return
@@ -125,13 +225,24 @@ class TensorBoard:
         self.w.add_image("target", np.clip(target, 0, 1)[None], epoch)
         self.w.add_image("prediction", np.clip(pred, 0, 1)[None], epoch)
 
+    @_tb_guard
     def flush(self) -> None:
         if self.w is not None:
             self.w.flush()
+            self.check_alive()
+
+    def check_alive(self) -> None:
+        """Raise if the log folder or event file was removed: writes there would be lost or fail later."""
+        event_file = getattr(getattr(self.w.file_writer, "event_writer", None), "_file_name", None)
+        if not Path(self.log_dir).is_dir() or (event_file and not Path(os.fsdecode(event_file)).exists()):
+            raise OSError(f"the TensorBoard log {os.fsdecode(event_file or self.log_dir)} was removed during the run")
 
     def close(self) -> None:
         if self.w is not None:
-            self.w.close()
+            try:
+                self.w.close()
+            except Exception:  # a broken writer was already reported; do not mask that error
+                pass
 
 
 def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool = True,
@@ -140,7 +251,11 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
 
     ``stop_after`` ends the run after that many epochs of this process (for tests).
     """
+    check_sizes(cfg)
     device = pick_device(cfg.device)
+    # under torchrun: join the process group; only rank 0 prints, logs and writes checkpoints
+    dctx, device = ddp.init_distributed(device)
+    show_progress = show_progress and dctx.is_main
     precision = resolve_precision(cfg.precision, device)
     ckpt = None
     if cfg.ckpt:
@@ -181,10 +296,15 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
         else:
             print(f"fine-tuning from the weights of {cfg.ckpt} with a fresh optimizer")
     ev = EvalSettings(cfg.min_distance, cfg.peak_threshold, cfg.match_px)
+    # `net` trains (DDP when several processes); `model` is the bare module that is saved and evaluated
+    net = ddp.wrap_model(model, dctx, device)
     writer = CheckpointWriter(cfg.ckpt_dir, keep_ckpts)
-    tb = TensorBoard(cfg.log_dir, enabled=bool(cfg.log_dir))
+    if ckpt is not None and not cfg.finetune:
+        writer.adopt(cfg.ckpt, start)
+    tb = TensorBoard(cfg.log_dir, enabled=bool(cfg.log_dir) and dctx.is_main)
     shuffle_gen = torch.Generator()
-    val_loader = make_loader(val_ds, cfg, shuffle=False, device=device)
+    dist_sampler = ddp.train_sampler(train_ds, dctx, cfg.seed)
+    val_loader = make_loader(val_ds, cfg, shuffle=False, device=device, sampler=ddp.eval_sampler(val_ds, dctx))
     print(f"training on {len(train_ds)} samples, validating on {len(val_ds)}; device {device}, "
           f"precision {precision}, input {cfg.input_size}px, channels {cfg.channels}")
     done = 0
@@ -193,15 +313,23 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             t0 = time.time()
             train_ds.set_epoch(epoch)
             shuffle_gen.manual_seed(cfg.seed * 1_000_003 + epoch)
-            loader = make_loader(train_ds, cfg, shuffle=True, device=device, generator=shuffle_gen)
-            tm = train_one_epoch(model, loader, optimizer, device, precision, cfg.stack_loss, ev, epoch,
-                                 scaler=scaler, mem_format=mem, show_progress=show_progress)
+            if dist_sampler is not None:
+                dist_sampler.set_epoch(epoch)
+            loader = make_loader(train_ds, cfg, shuffle=True, device=device, generator=shuffle_gen,
+                                 sampler=dist_sampler, train=True)
+            tm = train_one_epoch(net, loader, optimizer, device, precision, cfg.stack_loss, ev, epoch,
+                                 scaler=scaler, mem_format=mem, show_progress=show_progress,
+                                 keep_scores=dctx.enabled)
+            tm = ddp.reduce_summary(tm, tm.pop("scores", []), dctx)
             scheduler.step()
             vres = evaluate(model, val_loader, device, precision, cfg.stack_loss, ev,
                             show_progress=show_progress, mem_format=mem, desc="val")
-            vm = vres.summary
+            vm = vres.summary = ddp.reduce_summary(vres.summary, vres.scores, dctx)
+            if dctx.enabled:  # every process's validation images, for the F1 line
+                vres.peaks, vres.corners = ddp.gather_list(vres.peaks, dctx), ddp.gather_list(vres.corners, dctx)
             print(train_log_lines(epoch, tm))
             print(format_report_line(vm))
+            print(format_f1_line(f1_at(vres.peaks, vres.corners, cfg.threshold, cfg.f1_px), cfg.f1_px, cfg.threshold))
             score = best_score(vm)
             row = {"epoch": epoch, "train_loss": tm["loss"], "val_loss": vm["loss"], "lr": scheduler.get_last_lr()[0],
                    "seconds": time.time() - t0, **{f"train_{k}": tm[k] for k in ("recall", "precision1",
@@ -219,15 +347,22 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             improved = score > best
             best = max(best, score)
             payload = make_payload(epoch, model, optimizer, scheduler, scaler, cfg, tm["loss"], best, history)
-            path = writer.save(f"hg_ckpt_{epoch}.pth", payload, periodic=True)
-            if improved:
-                writer.save("best_ckpt/model.pth", payload)
+            path = writer.save_epoch(payload, improved) if dctx.is_main else None
+            if improved and dctx.is_main:
                 print(f"saved {path} and best_ckpt/model.pth (val score {score:.3f})")
+            if tb.error is not None:  # stop rather than train on without logs; this epoch is saved
+                raise OSError(f"TensorBoard logging to {cfg.log_dir} failed at epoch {epoch} ({tb.error}); "
+                              f"stopped after saving {path}; resume with --ckpt {path}")
             done += 1
             if stop_after is not None and done >= stop_after:
                 break
+    except KeyboardInterrupt:
+        if dctx.is_main:
+            writer.save_on_interrupt(cfg.ckpt)
+        raise
     finally:
         tb.close()
+        ddp.cleanup_distributed()
     return {"history": history, "best_score": best}
 
 

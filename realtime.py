@@ -1,0 +1,261 @@
+"""Real-time towel corner detection: grasp points in 3-D from a depth stream, live picture, JSON lines.
+
+``python realtime.py --ckpt CKPT --source SOURCE`` where SOURCE is a folder, ``rosbag:PATH``,
+``ros`` or ``camera:N``. Each frame gives one JSON line (stdout or ``--jsonl FILE``); the
+picture goes to a window when a display exists, or to ``--video FILE.mp4`` / ``--frames DIR``.
+The crop, input size and channels come from the checkpoint. See docs/realtime.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from data.format import DatasetError
+from utils.checkpoint import CheckpointError
+from utils.inference import (
+    DEFAULT_THRESHOLD,
+    XTION_INTRINSICS,
+    CornerDetector,
+    Detection,
+    LatencyLog,
+    detection_record,
+    parse_intrinsics,
+)
+
+EXIT_BAD_INPUT = 2
+RED, GREEN = (255, 0, 0), (0, 255, 0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python realtime.py", description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--ckpt", required=True, help="trained checkpoint (gives model and preprocessing)")
+    ap.add_argument("--source", required=True,
+                    help="DIR (dataset or depth images), rosbag:PATH (ROS 1 .bag or ROS 2 folder), ros, "
+                         "camera:N (OpenNI2 device) or camera:FILE (depth video)")
+    ap.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD,
+                    help="a corner's heatmap peak must reach this (targets peak at 1.0)")
+    ap.add_argument("--max_corners", type=int, default=4, help="at most this many corners per frame")
+    ap.add_argument("--min_distance", type=float, default=19.0, help="min distance between corners, crop pixels")
+    ap.add_argument("--window", type=int, default=2, help="depth median over a (2W+1)-square window")
+    ap.add_argument("--intrinsics", default=None,
+                    help="fx,fy,cx,cy in full-frame pixels (default: the bag's camera_info, else Xtion "
+                         + ",".join(str(v) for v in XTION_INTRINSICS) + ")")
+    ap.add_argument("--jsonl", default=None, help="write the JSON lines here instead of stdout")
+    ap.add_argument("--video", default=None, help="write the pictures as an MP4 video")
+    ap.add_argument("--video_fps", type=float, default=10.0, help="frame rate of --video")
+    ap.add_argument("--frames", default=None, help="write the pictures as DIR/frame_NNNNNN.png")
+    ap.add_argument("--display", choices=("auto", "on", "off"), default="auto",
+                    help="window with the picture (auto: when a display exists); q quits")
+    ap.add_argument("--compare", default=None, help="second checkpoint, overlaid in green (first in red)")
+    ap.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="inference engine")
+    ap.add_argument("--onnx", default=None, help="ONNX model for --backend onnx (python -m utils.export)")
+    ap.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="fp32",
+                    help="torch backend: bf16 autocast + channels_last on CPUs with native bf16; fp16/bf16 on CUDA")
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu", help="torch backend device")
+    ap.add_argument("--max_frames", type=int, default=0, help="stop after N frames (0 = whole source)")
+    ap.add_argument("--depth_topic", default=None, help="bag/ROS depth topic (default hw_ then sw_registered)")
+    ap.add_argument("--rgb_topic", default=None, help="bag/ROS RGB topic (default /camera/rgb/image_rect_color)")
+    ap.add_argument("--max_dt", type=float, default=1 / 60, help="max depth-RGB time gap, s")
+    ap.add_argument("--every", type=int, default=1, help="bags: keep every K-th frame")
+    ap.add_argument("--depth_scale", type=float, default=0.01, help="camera:FILE: metres per grey level")
+    return ap
+
+
+# --- pictures -------------------------------------------------------------------------
+def _base(det: Detection) -> np.ndarray:
+    from utils.visualize import gray
+
+    prep = det.prepared
+    return prep.rgb.copy() if prep.rgb is not None else gray(prep.depth01)
+
+
+def _circles(img: np.ndarray, det: Detection, color: tuple[int, int, int]) -> None:
+    import cv2
+
+    for c in det.corners:
+        cv2.circle(img, (int(round(c.crop_rc[1])), int(round(c.crop_rc[0]))), 8, color, 2)
+
+
+def render(det: Detection, other: Detection | None = None, caption: str = "") -> np.ndarray:
+    """heatmap | RGB (or depth) with corners. With ``other``: heatmaps in red/green, circles likewise."""
+    import cv2
+
+    from utils.visualize import afmhot, draw_peaks
+
+    # absolute scale (targets peak at 1): a frame without a towel should look dark, not be stretched
+    heat = np.clip(det.heat_in_crop(), 0, 1)
+    if other is None:
+        hm = afmhot(heat)
+        pts = np.array([c.crop_rc for c in det.corners]).reshape(-1, 2)
+        view = draw_peaks(_base(det), pts)
+    else:
+        heat_b = np.clip(other.heat_in_crop(), 0, 1)
+        hm = (np.stack([heat, heat_b, np.zeros_like(heat)], axis=-1) * 255).astype(np.uint8)
+        view = _base(det)
+        _circles(view, det, RED)
+        _circles(view, other, GREEN)
+    sep = np.full((hm.shape[0], 4, 3), 255, dtype=np.uint8)
+    pic = np.ascontiguousarray(np.concatenate([hm, sep, view], axis=1))
+    if caption:
+        cv2.putText(pic, caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return pic
+
+
+def display_available() -> bool:
+    """A window can open: OpenCV has a GUI backend and (on Linux) a display is set."""
+    import cv2
+
+    if re.search(r"GUI:\s+NONE", cv2.getBuildInformation()):
+        return False
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return False
+    return True
+
+
+class Outputs:
+    """Where each picture goes: window, MP4 video, PNG frames."""
+
+    def __init__(self, window: bool, video: str | None, video_fps: float, frames: str | None):
+        self.window, self.video_path, self.fps = window, video, video_fps
+        self.frames_dir = Path(frames) if frames else None
+        if self.frames_dir is not None:
+            self.frames_dir.mkdir(parents=True, exist_ok=True)
+        self.writer = None
+        self.size: tuple[int, int] | None = None
+        self.count = 0
+
+    @property
+    def wanted(self) -> bool:
+        return self.window or self.video_path is not None or self.frames_dir is not None
+
+    def put(self, pic_rgb: np.ndarray) -> bool:
+        """Write/show one picture; False when the user pressed q."""
+        import cv2
+
+        bgr = cv2.cvtColor(pic_rgb, cv2.COLOR_RGB2BGR)
+        if self.size is None:
+            self.size = (bgr.shape[1], bgr.shape[0])
+        elif (bgr.shape[1], bgr.shape[0]) != self.size:
+            bgr = cv2.resize(bgr, self.size)  # a video needs one frame size
+        if self.video_path is not None:
+            if self.writer is None:
+                Path(self.video_path).parent.mkdir(parents=True, exist_ok=True)
+                self.writer = cv2.VideoWriter(self.video_path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, self.size)
+                if not self.writer.isOpened():
+                    raise OSError(f"{self.video_path}: OpenCV cannot write an MP4 video here")
+            self.writer.write(bgr)
+        if self.frames_dir is not None:
+            path = self.frames_dir / f"frame_{self.count:06d}.png"
+            if not cv2.imwrite(str(path), bgr):
+                raise OSError(f"{path}: could not write the picture")
+        self.count += 1
+        if self.window:
+            cv2.imshow("corners (q quits)", bgr)
+            if (cv2.waitKey(1) & 0xFF) == ord("q"):
+                return False
+        return True
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+        if self.window:
+            import cv2
+
+            cv2.destroyAllWindows()
+
+
+# --- main -------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    from utils.sources import open_source
+
+    intr = parse_intrinsics(args.intrinsics) if args.intrinsics else None
+    if args.threshold <= 0 or args.max_corners < 1 or args.window < 0:
+        raise ValueError("--threshold must be > 0, --max_corners >= 1 and --window >= 0")
+    if args.display == "on" and not display_available():
+        raise ValueError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
+                         "use --video FILE.mp4 or --frames DIR")
+    kw = {"threshold": args.threshold, "max_corners": args.max_corners, "min_distance": args.min_distance,
+          "window": args.window}
+    det = CornerDetector.from_checkpoint(args.ckpt, backend=args.backend, onnx_path=args.onnx,
+                                         precision=args.precision, device=args.device, **kw)
+    det_b = None
+    if args.compare:
+        # the comparison model runs on torch (an ONNX file of its own would need a second --onnx)
+        det_b = CornerDetector.from_checkpoint(args.compare, precision=args.precision if args.backend == "torch"
+                                               else "fp32", device=args.device, **kw)
+        if det_b.spec != det.spec:
+            print(f"note: {args.compare} was trained with other preprocessing ({det_b.spec}); each model gets "
+                  f"its own input", file=sys.stderr)
+    src = open_source(args.source, depth_topic=args.depth_topic, rgb_topic=args.rgb_topic, max_dt=args.max_dt,
+                      every=args.every, depth_scale=args.depth_scale)
+    window = args.display == "on" or (args.display == "auto" and display_available())
+    outs = Outputs(window, args.video, args.video_fps, args.frames)
+    jsonl = open(args.jsonl, "w", encoding="utf-8") if args.jsonl else sys.stdout  # noqa: SIM115
+    summary_to = sys.stdout if args.jsonl else sys.stderr  # keep stdout pure JSON lines
+    print(f"{src.description}; model {det.name} ({args.backend}, input {det.spec.input_size} px, "
+          f"{det.spec.channels}); threshold {args.threshold}", file=sys.stderr)
+    log, log_b = LatencyLog(), LatencyLog()
+    n = 0
+    t0 = time.perf_counter()
+    interrupted = False
+    try:
+        for frame in src:
+            if args.max_frames and n >= args.max_frames:
+                break
+            for d in (det, det_b):
+                if d is not None:
+                    d.intrinsics = intr or src.intrinsics or XTION_INTRINSICS  # ROS camera_info may come late
+            res = det.detect(frame.depth_m, frame.rgb)
+            log.add(res.timings)
+            rec = detection_record(n, frame.t, res.corners)
+            res_b = None
+            if det_b is not None:
+                res_b = det_b.detect(frame.depth_m, frame.rgb)
+                log_b.add(res_b.timings)
+                rec["compare_corners"] = [c.as_dict() for c in res_b.corners]
+            jsonl.write(json.dumps(rec) + "\n")
+            jsonl.flush()
+            n += 1
+            if outs.wanted:
+                total = sum(res.timings.values()) * 1000
+                if not outs.put(render(res, res_b, f"frame {n - 1}  {total:.0f} ms  {len(res.corners)} corners")):
+                    break
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        wall = time.perf_counter() - t0
+        src.close()
+        outs.close()
+        if jsonl is not sys.stdout:
+            jsonl.close()
+    if det_b is not None:
+        print(f"compare {det_b.name}: " + log_b.summary(wall), file=summary_to)
+    print(log.summary(wall), file=summary_to)
+    return 130 if interrupted else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except (DatasetError, CheckpointError, ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except RuntimeError as e:  # pick_device / resolve_precision word their user errors with the flag
+        if not (str(e).startswith("--") or "requested but no CUDA" in str(e)):
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

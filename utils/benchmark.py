@@ -1,0 +1,466 @@
+"""Speed of this project beside the peer package, measured in one run: ``python -m utils.benchmark``.
+
+Every figure is a median (and p95) of at least 10 timed repetitions after warm-up. Ours and
+the peer (``pytorch-stacked-hourglass``, ``hg2``) are timed interleaved, one repetition each in
+turn, so load from other processes on a shared machine hits both alike and the ratios hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.hourglass import StackedHourglass, build_model, fold_batchnorm
+from utils.engine import heatmap_loss
+from utils.runtime import cpu_has_fast_bf16
+
+FULL_MODEL = {"channels": "dec", "depth": True, "stacks": 2, "blocks": 1, "features": 256, "joints": 1}
+PEER_MULTIPLE = 64  # the peer's hourglass upsamples by exact factors of 2: its input must be a multiple of 64
+
+
+@dataclass
+class Row:
+    section: str
+    case: str
+    input: int
+    batch: int
+    precision: str
+    median_ms: float
+    p95_ms: float
+    n: int
+    value: float | None = None  # samples/s, GFLOP/s, MB or a ratio, per ``unit``
+    unit: str = ""
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def _stats(ts: list[float]) -> tuple[float, float]:
+    a = np.asarray(ts) * 1e3
+    return float(np.median(a)), float(np.percentile(a, 95))
+
+
+def time_interleaved(fns: dict[str, Callable[[], object]], reps: int, warmup: int = 2,
+                     sync: Callable[[], None] = lambda: None) -> dict[str, list[float]]:
+    """Seconds per call of each function, taking turns (warm-up calls not counted)."""
+    for f in fns.values():
+        for _ in range(warmup):
+            f()
+        sync()
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, f in fns.items():
+            sync()
+            t = time.perf_counter()
+            f()
+            sync()
+            out[k].append(time.perf_counter() - t)
+    return out
+
+
+def peer_model() -> torch.nn.Module | None:
+    """The peer's two-stack hourglass, randomly initialised (never downloads weights)."""
+    try:
+        import stacked_hourglass
+    except ImportError:
+        return None
+    return stacked_hourglass.hg2(pretrained=False)
+
+
+def peer_input(size: int) -> int:
+    return -(-size // PEER_MULTIPLE) * PEER_MULTIPLE
+
+
+def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.device) -> Callable[[], object]:
+    """One batch-1 inference call. Modes: fp32; bf16/fp16 (autocast, channels_last, as evaluate runs);
+    fast (BatchNorm folded, weights and input in bf16 (CPU) / fp16 (CUDA), channels_last)."""
+    m = copy.deepcopy(model).eval().to(device)
+    x = torch.randn(1, 3, size, size, device=device)
+    if mode == "fp32":
+        def run():
+            with torch.inference_mode():
+                return m(x)
+        return run
+    cl = torch.channels_last
+    if mode == "fast":
+        dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
+        if isinstance(m, StackedHourglass):
+            m = fold_batchnorm(m)
+        m = m.to(memory_format=cl).to(dtype)
+        xf = x.to(memory_format=cl).to(dtype)
+
+        def run_fast():
+            with torch.inference_mode():
+                return m(xf)
+        return run_fast
+    dtype = torch.bfloat16 if mode == "bf16" else torch.float16
+    m = m.to(memory_format=cl)
+    xc = x.contiguous(memory_format=cl)
+
+    def run_amp():
+        with torch.inference_mode(), torch.autocast(device.type, dtype=dtype):
+            return m(xc)
+    return run_amp
+
+
+def count_flops(model: torch.nn.Module, size: int) -> float:
+    """FLOPs of one batch-1 forward pass (convolutions and matrix products, torch.utils.flop_counter)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    m = copy.deepcopy(model).eval()
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        m(torch.randn(1, 3, size, size))
+    return float(fc.get_total_flops())
+
+
+def onnx_fn(model: torch.nn.Module, size: int, threads: int, tmp: Path) -> Callable[[], object] | None:
+    """ONNX Runtime session of ``model`` (fp32, CPU); None when onnxruntime or the exporter is missing."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return None
+    path = tmp / f"model{size}.onnx"
+    x = torch.randn(1, 3, size, size)
+    try:
+        torch.onnx.export(copy.deepcopy(model).eval(), (x,), str(path), input_names=["x"], opset_version=17,
+                          dynamo=False)
+    except Exception as e:  # the exporter's own dependencies may be absent: report, do not fail
+        print(f"note: ONNX export failed ({type(e).__name__}: {str(e)[:120]})", file=sys.stderr)
+        return None
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    feed = {"x": x.numpy()}
+    return lambda: sess.run(None, feed)
+
+
+def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> None:
+    ours = build_model(FULL_MODEL)
+    peer = peer_model()
+    threads = torch.get_num_threads()
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    for size in args.sizes:
+        psize = peer_input(size)
+        flops = count_flops(ours, size)
+        pflops = count_flops(peer, psize) if peer is not None else None
+        if device.type == "cpu":
+            modes = ["fp32", "bf16", "fast"]
+        else:
+            modes = ["fp32", "fp16", "bf16", "fast"] if torch.cuda.is_bf16_supported() else ["fp32", "fp16", "fast"]
+        fns, info = {}, {}
+        for mode in modes:
+            fns[f"ours {mode}"] = forward_fn(ours, size, mode, device)
+            info[f"ours {mode}"] = ("ours", mode, size, flops)
+            if peer is not None and mode != "fast":
+                fns[f"peer {mode}"] = forward_fn(peer, psize, mode, device)
+                info[f"peer {mode}"] = ("peer", mode, psize, pflops)
+        if device.type == "cpu" and not args.no_onnx:
+            f = onnx_fn(ours, size, threads, tmp)
+            if f is not None:
+                fns["ours onnxruntime"] = f
+                info["ours onnxruntime"] = ("ours", "ort-fp32", size, flops)
+        ts = time_interleaved(fns, args.reps, warmup=args.warmup, sync=sync)
+        med = {}
+        for k, t in ts.items():
+            who, mode, s, fl = info[k]
+            m, p = _stats(t)
+            med[k] = m
+            note = "peer input padded to a multiple of 64" if who == "peer" and s != size else ""
+            prec = {"fast": "bf16 folded" if device.type == "cpu" else "fp16 folded"}.get(mode, mode)
+            gf = fl / (m / 1e3) / 1e9 if fl else None
+            rows.append(Row("inference", f"{who} {prec}", s, 1, prec, m, p, len(t), gf, "GFLOP/s", note,
+                            {"gflop": fl / 1e9 if fl else None}))
+        for mode in modes:
+            base = "peer fp16" if mode == "fast" and device.type == "cuda" else (
+                "peer bf16" if mode == "fast" else f"peer {mode}")
+            if base in med and f"ours {mode}" in med:
+                r = med[f"ours {mode}"] / med[base]
+                rows.append(Row("inference", f"ours/peer {mode}", size, 1, mode, math_nan(), math_nan(), 0, r,
+                                "ratio", f"vs {base} at input {psize}"))
+
+
+def math_nan() -> float:
+    return float("nan")
+
+
+def train_step_fn(size: int, batch: int, precision: str, device: torch.device) -> Callable[[], object]:
+    """One RMSprop step of the full model on random data (the loop of utils.engine.train_one_epoch)."""
+    from utils.runtime import autocast, memory_format
+
+    mem = memory_format(precision, device)
+    model = build_model(FULL_MODEL).to(device).to(memory_format=mem).train()
+    opt = torch.optim.RMSprop(model.parameters(), lr=5e-4)
+    x = torch.rand(batch, 3, size, size, device=device).contiguous(memory_format=mem)
+    target = torch.rand(batch, 1, size, size, device=device) * 0.1
+    scaler = torch.amp.GradScaler("cuda") if precision == "fp16" else None
+
+    def step():
+        with autocast(precision, device):
+            out = model(x)
+        loss = heatmap_loss(out, target)
+        opt.zero_grad(set_to_none=True)
+        if scaler is not None:
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
+        else:
+            loss.backward()
+            opt.step()
+        return loss.item()
+    return step
+
+
+def bench_training(args, device: torch.device, rows: list[Row]) -> dict:
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    precs = ["fp32", "bf16"] if device.type == "cpu" else ["fp32", "fp16", "bf16"]
+    rates = {}
+    for size in args.train_sizes:
+        for batch in (1, 4):
+            for prec in precs:
+                f = train_step_fn(size, batch, prec, device)
+                t = time_interleaved({"s": f}, args.train_reps, warmup=args.warmup, sync=sync)["s"]
+                m, p = _stats(t)
+                rates[(size, batch, prec)] = batch / (m / 1e3)
+                rows.append(Row("training", "ours step", size, batch, prec, m, p, len(t), batch / (m / 1e3),
+                                "samples/s"))
+                del f
+    return rates
+
+
+def bench_loader(args, rows: list[Row], rates: dict, tmp: Path) -> None:
+    """Samples per second of the real data pipeline (DEC channels, augmentation on), batch 4."""
+    from utils.config import Config
+    from utils.setup import make_dataset, make_loader
+
+    data = Path(args.data_dir) if args.data_dir else None
+    if data is None or not (data / "train_dataset").is_dir():
+        from tests.tiny_data import write_dataset
+
+        data = write_dataset(tmp / "data", n_train=args.loader_samples, n_val=1, seed=0)
+    batch = 4
+    for size in args.train_sizes:
+        for workers in (0, 2):
+            cfg = Config(data_dir=str(data), input_size=size, channels="dec", augment=True, workers=workers,
+                         batch_size=batch, max_samples=args.loader_samples)
+            ds = make_dataset(cfg, "train", train=True)
+            ds.set_epoch(1)
+            loader = make_loader(ds, cfg, shuffle=True, device=torch.device("cpu"))
+            it = iter(loader)
+            next(it)  # worker start-up and first decode: warm-up
+            ts = []
+            t = time.perf_counter()
+            for _ in it:
+                now = time.perf_counter()
+                ts.append(now - t)
+                t = now
+            m, p = _stats(ts)
+            sps = batch / (m / 1e3)
+            train = max((v for (s, b, _), v in rates.items() if s == size and b == batch), default=None)
+            ratio = sps / train if train else None
+            rows.append(Row("data", f"loader workers={workers}", size, batch, "-", m, p, len(ts), sps,
+                            "samples/s", f"{ratio:.1f}x the fastest training step" if ratio else "",
+                            {"ratio_to_training": ratio}))
+
+
+def bench_peaks(args, rows: list[Row]) -> None:
+    """Peak finding (torch NMS, batched; numpy reference) and scoring, per 495 heatmap."""
+    from utils.metrics import find_peaks, find_peaks_torch, score_image
+    from utils.targets import gaussian_heatmap
+
+    rng = np.random.default_rng(0)
+    size, batch = 495, 8
+    corners = [rng.uniform(40, 450, (4, 2)) for _ in range(batch)]
+    heat = np.stack([gaussian_heatmap(c, (size, size), 7.0) for c in corners]).astype(np.float32)
+    heat += rng.uniform(0, 0.05, heat.shape).astype(np.float32)
+    ht = torch.from_numpy(heat)[:, None]
+    peaks = find_peaks_torch(ht, 19, 0.1)
+    ts = time_interleaved({
+        "torch": lambda: find_peaks_torch(ht, 19, 0.1),
+        "numpy": lambda: [find_peaks(h, 19, 0.1) for h in heat],
+        "score": lambda: [score_image(p, c, 8.0) for (p, _), c in zip(peaks, corners)],
+    }, args.reps, warmup=1)
+    names = {"torch": "peaks, max-pool NMS (batched)", "numpy": "peaks, numpy reference",
+             "score": "match + score_image"}
+    for k, t in ts.items():
+        m, p = _stats([x / batch for x in t])
+        rows.append(Row("peaks", names[k], size, batch, "fp32", m, p, len(t), None, "", "per image"))
+
+
+def memory_probe(size: int, batch: int, precision: str, steps: int) -> dict:
+    """Run in a fresh process: a few training steps, then this process's peak resident memory."""
+    f = train_step_fn(size, batch, precision, torch.device("cpu"))
+    for _ in range(steps):
+        f()
+    return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def bench_memory(args, rows: list[Row]) -> None:
+    root = Path(__file__).resolve().parents[1]
+    for prec in args.mem_precisions:
+        cmd = [sys.executable, "-m", "utils.benchmark", "--_memprobe", f"495,4,{prec},{args.mem_steps}"]
+        env = {**os.environ, "PYTHONPATH": str(root)}
+        t = time.perf_counter()
+        r = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
+        dt = time.perf_counter() - t
+        if r.returncode != 0:
+            rows.append(Row("memory", "training process", 495, 4, prec, math_nan(), math_nan(), 0, None, "MB",
+                            f"probe failed: {r.stderr[-200:]}"))
+            continue
+        mb = json.loads(r.stdout.strip().splitlines()[-1])["peak_rss_mb"]
+        rows.append(Row("memory", "training process peak RSS", 495, 4, prec, math_nan(), math_nan(),
+                        args.mem_steps, mb, "MB", f"{args.mem_steps} steps, fresh process, {dt:.0f} s"))
+
+
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def cpu_peak_gflops(cores: int) -> dict:
+    """Theoretical peak from the clock: 64 fp32 FLOP/cycle/core (2 AVX-512 FMA units, an assumption)
+    and 1024 bf16 FLOP/cycle/core with AMX."""
+    mhz = 0.0
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("cpu MHz"):
+                mhz = float(line.split(":")[1])
+                break
+    except OSError:
+        pass
+    ghz = mhz / 1e3
+    flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
+    return {"ghz": ghz, "fp32": cores * ghz * 64, "bf16_amx": cores * ghz * 1024 if "amx_bf16" in flags else None}
+
+
+def check_targets(rows: list[Row]) -> list[dict]:
+    def get(section, case, size, batch=None, prec=None):
+        for r in rows:
+            if (r.section == section and r.case == case and r.input == size and (batch is None or r.batch == batch)
+                    and (prec is None or r.precision == prec)):
+                return r
+        return None
+
+    out = []
+    auto = get("inference", "ours bf16 folded", 495) if cpu_has_fast_bf16() else get("inference", "ours fp32", 495)
+    if auto:
+        out.append({"target": "inference 495, --precision auto <= 100 ms", "measured": auto.median_ms,
+                    "met": auto.median_ms <= 100})
+    for mode in ("fp32", "bf16", "fast"):
+        # the peer needs a multiple of 64: 512 (full run) and 256 are the same input for both
+        r = get("inference", f"ours/peer {mode}", 512) or get("inference", f"ours/peer {mode}", 256)
+        if r:
+            out.append({"target": f"ours/peer {mode} at {r.input} <= 1.0", "measured": r.value,
+                        "met": r.value <= 1.0})
+    tr = get("training", "ours step", 256, 4, "bf16")
+    if tr:
+        out.append({"target": "training 256, batch 4, bf16 >= 10 samples/s", "measured": tr.value,
+                    "met": tr.value >= 10})
+        inf = get("inference", "ours bf16", 256)
+        epoch = 312 / tr.value + (88 * inf.median_ms / 1e3 if inf else 0.0)
+        out.append({"target": "epoch of 312 train + 88 val samples at 256 < 60 s (estimate)", "measured": epoch,
+                    "met": epoch < 60})
+    mem = [r for r in rows if r.section == "memory" and r.value is not None]
+    for r in mem:
+        out.append({"target": f"training peak memory 495 batch 4 {r.precision} < 4096 MB", "measured": r.value,
+                    "met": r.value < 4096})
+    return out
+
+
+def format_table(rows: list[Row], meta: dict, targets: list[dict]) -> str:
+    lines = [f"# benchmark {meta['date']}  {meta['cpu']}  torch {meta['torch']}  threads {meta['threads']}  "
+             f"device {meta['device']}  load average {meta['load_before']} -> {meta['load_after']}",
+             "| section | case | input | batch | precision | median ms | p95 ms | n | value | note |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        med = "" if r.median_ms != r.median_ms else f"{r.median_ms:.1f}"
+        p95 = "" if r.p95_ms != r.p95_ms else f"{r.p95_ms:.1f}"
+        val = "" if r.value is None else f"{r.value:.2f} {r.unit}"
+        lines.append(f"| {r.section} | {r.case} | {r.input} | {r.batch} | {r.precision} | {med} | {p95} | {r.n} "
+                     f"| {val} | {r.note} |")
+    if targets:
+        lines.append("")
+        for t in targets:
+            lines.append(f"- {'MET ' if t['met'] else 'MISS'} {t['target']}: measured {t['measured']:.2f}")
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="fewer cases and repetitions (under 2 min on 2 cores)")
+    p.add_argument("--json", default="", help="also write the table as JSON to this file")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument("--data_dir", default="", help="dataset for the loader figures (default: generated)")
+    p.add_argument("--no_onnx", action="store_true", help="skip ONNX Runtime")
+    p.add_argument("--_memprobe", default="", help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    a.warmup = 2
+    if a.quick:
+        a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 256], [256], 10, 10
+        a.mem_precisions, a.mem_steps, a.loader_samples = ["bf16"], 2, 44
+    else:
+        a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 512, 256], [495, 256], 20, 10
+        a.mem_precisions, a.mem_steps, a.loader_samples = ["fp32", "bf16"], 3, 44
+    return a
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args._memprobe:
+        size, batch, prec, steps = args._memprobe.split(",")
+        print(json.dumps(memory_probe(int(size), int(batch), prec, int(steps))))
+        return 0
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("error: --device cuda but no CUDA device is available", file=sys.stderr)
+        return 2
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    t0 = time.time()
+    meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpu": cpu_model(), "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "device": args.device if args.device == "cpu"
+            else torch.cuda.get_device_name(), "mkldnn": torch.backends.mkldnn.is_available(),
+            "fast_bf16": cpu_has_fast_bf16(), "load_before": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+            "quick": args.quick, "cpu_peak_gflops": cpu_peak_gflops(torch.get_num_threads())}
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        bench_inference(args, device, rows, tmp)
+        rates = bench_training(args, device, rows)
+        if device.type == "cpu":
+            bench_loader(args, rows, rates, tmp)
+            bench_memory(args, rows)
+        bench_peaks(args, rows)
+    meta["load_after"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    meta["seconds"] = round(time.time() - t0, 1)
+    targets = check_targets(rows) if device.type == "cpu" else []
+    print(format_table(rows, meta, targets))
+    print(f"({meta['seconds']} s)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"meta": meta, "rows": [asdict(r) for r in rows],
+                                               "targets": targets}, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

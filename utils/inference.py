@@ -1,0 +1,447 @@
+"""Corner detection on single frames for live use: preprocessing, torch/ONNX network, peaks, 3-D points.
+
+:class:`CornerDetector` turns one depth frame (full 480x640 or already cropped) into
+ranked corners in the crop and full frame, with a median depth and a pinhole 3-D
+point each. The preprocessing is the dataset's own (crop, normalise, channels, trim,
+letterbox), read from the checkpoint's stored configuration.
+
+``python -m utils.inference --bench`` measures latency per frame for each precision
+and backend (the README's table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from data.channels import make_channels
+from data.dataset import normalise_depth
+from data.format import CropBox, DatasetError, crop_frame
+from data.transforms import Letterbox, letterbox, letterbox_geometry, trim_excess
+from utils.metrics import find_peaks_torch
+
+# OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
+XTION_INTRINSICS = (570.3422, 570.3422, 319.5, 239.5)
+DEFAULT_THRESHOLD = 0.3  # of the target gaussians' 1.0 peak
+STAGES = ("preprocess", "network", "peaks")
+
+Network = Callable[[torch.Tensor], torch.Tensor]  # (B, C, S, S) input -> (B, 1, S, S) heatmap
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """The preprocessing a checkpoint was trained with."""
+
+    crop: CropBox | None
+    input_size: int
+    channels: str = "dec"
+    depth: bool = True
+
+    @classmethod
+    def from_data_config(cls, data_config: dict) -> InputSpec:
+        crop = data_config.get("crop")
+        return cls(crop=crop if isinstance(crop, CropBox) or crop is None else CropBox.parse(str(crop)),
+                   input_size=int(data_config["input_size"]), channels=str(data_config.get("channels", "dec")),
+                   depth=bool(data_config.get("depth", True)))
+
+    @property
+    def in_channels(self) -> int:
+        from data.channels import input_channels
+
+        return input_channels(self.channels) if self.depth else 3
+
+    @property
+    def offset(self) -> tuple[int, int]:
+        """Crop-frame (0, 0) in full-frame pixels."""
+        return (self.crop.top, self.crop.left) if self.crop is not None else (0, 0)
+
+
+@dataclass
+class Prepared:
+    """One frame ready for the network, with what is needed to read its output."""
+
+    x: torch.Tensor  # (1, C, S, S) float32
+    geom: Letterbox
+    depth_m: np.ndarray  # cropped and trimmed, metres, 0 = none
+    depth01: np.ndarray  # what the network saw (before channels), HxW in [0, 1]
+    rgb: np.ndarray | None  # cropped and trimmed uint8 RGB
+
+
+@dataclass
+class Corner:
+    score: float
+    crop_rc: tuple[float, float]
+    frame_rc: tuple[float, float]
+    depth_m: float | None
+    xyz_m: tuple[float, float, float] | None
+
+    def as_dict(self) -> dict:
+        r = _round
+        return {"score": r(self.score, 4), "crop_rc": [r(v, 2) for v in self.crop_rc],
+                "frame_rc": [r(v, 2) for v in self.frame_rc],
+                "depth_m": None if self.depth_m is None else r(self.depth_m, 4),
+                "xyz_m": None if self.xyz_m is None else [r(v, 4) for v in self.xyz_m]}
+
+
+@dataclass
+class Detection:
+    corners: list[Corner]
+    heat: torch.Tensor  # (S, S) last-stack heatmap in the input frame, float32
+    prepared: Prepared
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+
+    def heat_in_crop(self) -> np.ndarray:
+        """The heatmap resized to the cropped frame (for pictures)."""
+        from utils.visualize import heatmap_to_image_frame
+
+        return heatmap_to_image_frame(self.heat.cpu().numpy(), self.prepared.geom, self.prepared.depth_m.shape)
+
+
+def _round(v: float, nd: int) -> float:
+    return float(round(float(v), nd))
+
+
+# --- pure functions -------------------------------------------------------------------
+def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    """``fx,fy,cx,cy`` (pixels) -> tuple; fx and fy must be positive."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+        raise ValueError(f"--intrinsics expects fx,fy,cx,cy (4 numbers, fx and fy > 0), got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def window_median_depth(depth_m: np.ndarray, rc: Sequence[float], radius: int = 2) -> float | None:
+    """Median of the valid (finite, > 0) depth in the (2r+1)-square window at ``rc``; None if none."""
+    h, w = depth_m.shape[:2]
+    r, c = int(round(rc[0])), int(round(rc[1]))
+    win = depth_m[max(r - radius, 0):min(r + radius + 1, h), max(c - radius, 0):min(c + radius + 1, w)]
+    vals = win[np.isfinite(win) & (win > 0)]
+    return float(np.median(vals)) if vals.size else None
+
+
+def backproject(frame_rc: Sequence[float], z: float, intrinsics: Sequence[float]) -> tuple[float, float, float]:
+    """Pinhole camera-frame point (x right, y down, z forward, metres) of pixel (row, col) at depth z."""
+    fx, fy, cx, cy = intrinsics
+    return ((frame_rc[1] - cx) * z / fx, (frame_rc[0] - cy) * z / fy, z)
+
+
+def detection_record(frame: int, t: float, corners: Sequence[Corner]) -> dict:
+    """One JSON line of the real-time output (schema in docs/realtime.md)."""
+    return {"frame": int(frame), "t": _round(t, 6), "corners": [c.as_dict() for c in corners]}
+
+
+def percentile_ms(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q) * 1000.0) if len(values) else math.nan
+
+
+# --- preprocessing -----------------------------------------------------------------
+def prepare(depth_m: np.ndarray, rgb: np.ndarray | None, spec: InputSpec) -> Prepared:
+    """Crop, normalise, build channels, trim and letterbox one frame exactly as the dataset does."""
+    depth = np.ascontiguousarray(crop_frame(np.asarray(depth_m, dtype=np.float32), spec.crop, "depth frame"))
+    rgb_c = None if rgb is None else np.ascontiguousarray(crop_frame(rgb, spec.crop, "RGB frame"))
+    if rgb_c is not None and rgb_c.shape[:2] != depth.shape:
+        rgb_c = None  # unregistered colour cannot be drawn on, nor fed to the network
+    none = np.zeros((0, 2))
+    if spec.depth:
+        # a frame with no valid reading gives an all-zero input instead of a division by zero
+        depth01 = normalise_depth(depth) if depth.max() > 0 else np.zeros_like(depth)
+        chans = make_channels(depth01, spec.channels)
+    else:
+        if rgb_c is None:
+            raise DatasetError("the checkpoint was trained on RGB (depth False) but the source gives no "
+                               "registered RGB frame")
+        chans = rgb_c.astype(np.float32) / 255.0
+        depth01 = chans.mean(axis=2)
+    chans, _ = trim_excess(chans, none)
+    shape = chans.shape[:2]
+    geom = letterbox_geometry(shape, spec.input_size)
+    x = letterbox(chans.astype(np.float32), geom)
+    x_t = torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None]
+    return Prepared(x=x_t, geom=geom, depth_m=depth[:shape[0], :shape[1]], depth01=depth01[:shape[0], :shape[1]],
+                    rgb=None if rgb_c is None else rgb_c[:shape[0], :shape[1]])
+
+
+# --- networks ------------------------------------------------------------------------
+def torch_network(model: torch.nn.Module, precision: str, device: torch.device) -> Network:
+    """Callable running the last stack of ``model`` under inference mode and autocast."""
+    from utils.runtime import autocast, memory_format
+
+    mem = memory_format(precision, device)
+    model = model.eval().to(device).to(memory_format=mem)
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode(), autocast(precision, device):
+            out = model(x.to(device, non_blocking=True).contiguous(memory_format=mem))[-1]
+        return out.float()
+
+    return run
+
+
+def onnx_network(path: str | Path, spec: InputSpec, threads: int = 0) -> Network:
+    """Callable running an exported model with onnxruntime; its input must fit ``spec``."""
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: ONNX model not found (export one with python -m utils.export)")
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+    try:
+        sess = ort.InferenceSession(str(path), opts, providers=_ort_providers(ort))
+    except Exception as e:  # onnxruntime raises its own exception types for bad files
+        raise DatasetError(f"{path}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
+    inp = sess.get_inputs()[0]
+    want = [spec.in_channels, spec.input_size, spec.input_size]
+    if list(inp.shape[1:]) != want:
+        raise DatasetError(f"{path}: ONNX input is {inp.shape}, but the checkpoint's preprocessing gives "
+                           f"[batch, {', '.join(map(str, want))}]; export it from this checkpoint")
+    name, out_name = inp.name, sess.get_outputs()[0].name
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        y = sess.run([out_name], {name: np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)})[0]
+        return torch.from_numpy(y)
+
+    return run
+
+
+def _ort_providers(ort) -> list[str]:
+    have = ort.get_available_providers()
+    return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in have]
+
+
+def load_checkpoint_model(ckpt: str | Path) -> tuple[torch.nn.Module, InputSpec]:
+    """Model with the checkpoint's weights and the preprocessing stored with it."""
+    from utils.config import Config
+    from utils.setup import load_for_inference
+
+    cfg = Config()
+    model, _ = load_for_inference(str(ckpt), cfg, set())
+    return model, InputSpec.from_data_config(cfg.data_config())
+
+
+def choose_precision(precision: str, device: torch.device, warn: bool = True) -> str:
+    """Resolve ``auto``; bf16 on a CPU without native bf16 falls back to fp32 (it would be slower)."""
+    from utils.runtime import cpu_has_fast_bf16, resolve_precision
+
+    p = resolve_precision(precision, device)
+    if p == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16():
+        if warn:
+            print("warning: this CPU has no native bf16 (AVX512-BF16/AMX); using fp32", file=sys.stderr)
+        return "fp32"
+    return p
+
+
+# --- the detector ----------------------------------------------------------------------
+class CornerDetector:
+    """Frame -> ranked corners. ``net`` is the test seam: any (B,C,S,S) -> (B,1,S,S) callable."""
+
+    def __init__(self, spec: InputSpec, net: Network, *, threshold: float = DEFAULT_THRESHOLD,
+                 max_corners: int = 4, min_distance: float = 19.0,
+                 intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = 2,
+                 device: torch.device | None = None, name: str = "model"):
+        self.spec, self.net = spec, net
+        self.threshold, self.max_corners, self.min_distance = float(threshold), int(max_corners), float(min_distance)
+        self.intrinsics = tuple(float(v) for v in intrinsics)
+        self.window = int(window)
+        self.device = device or torch.device("cpu")
+        self.name = name
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: str | Path, *, backend: str = "torch", onnx_path: str | Path | None = None,
+                        precision: str = "fp32", device: str = "cpu", **kw) -> CornerDetector:
+        """Detector from a checkpoint (torch) or a checkpoint plus its ONNX export (onnx)."""
+        from utils.runtime import pick_device
+
+        dev = pick_device(device)
+        model, spec = load_checkpoint_model(ckpt)
+        if backend == "torch":
+            net = torch_network(model, choose_precision(precision, dev), dev)
+        elif backend == "onnx":
+            if onnx_path is None:
+                raise ValueError("--backend onnx needs --onnx MODEL.onnx (python -m utils.export makes one)")
+            if precision not in ("auto", "fp32"):
+                raise ValueError(f"--precision {precision} applies to --backend torch; the ONNX model runs in fp32")
+            net = onnx_network(onnx_path, spec)
+            dev = torch.device("cpu")
+        else:
+            raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
+        return cls(spec, net, device=dev, name=Path(ckpt).name, **kw)
+
+    def peaks(self, heat: torch.Tensor, geom: Letterbox) -> tuple[np.ndarray, np.ndarray]:
+        """Ranked peaks reaching ``threshold`` (max-pool NMS on the tensor), in the input frame."""
+        top = float(heat.max())
+        if not math.isfinite(top) or top < self.threshold or top <= 0:
+            return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.float32)
+        # find_peaks_torch thresholds relative to the maximum; this makes it the absolute --threshold
+        (pk, vals), = find_peaks_torch(heat[None, None], self.min_distance * geom.scale,
+                                       self.threshold / top, max_peaks=self.max_corners)
+        return pk, vals
+
+    def corners_from_peaks(self, pk: np.ndarray, vals: np.ndarray, prep: Prepared) -> list[Corner]:
+        """Crop/frame coordinates, window-median depth and 3-D point of each input-frame peak."""
+        out = []
+        off = self.spec.offset
+        for rc, v in zip(prep.geom.to_image(pk), vals):
+            crop_rc = (float(rc[0]), float(rc[1]))
+            frame_rc = (crop_rc[0] + off[0], crop_rc[1] + off[1])
+            z = window_median_depth(prep.depth_m, crop_rc, self.window)
+            if z is not None:
+                z = _round(z, 4)  # rounded first so that xyz_m[2] == depth_m exactly in the output
+            xyz = None if z is None else backproject(frame_rc, z, self.intrinsics)
+            out.append(Corner(float(v), crop_rc, frame_rc, z, xyz))
+        return out
+
+    def detect(self, depth_m: np.ndarray, rgb: np.ndarray | None = None) -> Detection:
+        """Run one frame; ``timings`` holds seconds spent in preprocessing, network and peaks."""
+        t0 = time.perf_counter()
+        prep = prepare(depth_m, rgb, self.spec)
+        t1 = time.perf_counter()
+        heat = self.net(prep.x)
+        if heat.device.type == "cuda":
+            torch.cuda.synchronize()
+        t2 = time.perf_counter()
+        heat = heat.detach().float().reshape(heat.shape[-2:])
+        pk, vals = self.peaks(heat, prep.geom)
+        corners = self.corners_from_peaks(pk, vals, prep)
+        t3 = time.perf_counter()
+        return Detection(corners, heat, prep, {"preprocess": t1 - t0, "network": t2 - t1, "peaks": t3 - t2})
+
+
+class LatencyLog:
+    """Per-stage latencies of processed frames; the final summary line."""
+
+    def __init__(self) -> None:
+        self.stages: dict[str, list[float]] = {s: [] for s in (*STAGES, "total")}
+
+    def add(self, timings: dict[str, float]) -> None:
+        for s in STAGES:
+            self.stages[s].append(timings.get(s, 0.0))
+        self.stages["total"].append(sum(timings.get(s, 0.0) for s in STAGES))
+
+    @property
+    def frames(self) -> int:
+        return len(self.stages["total"])
+
+    def summary(self, wall_s: float) -> str:
+        parts = [f"{self.frames} frames"]
+        for s, v in self.stages.items():
+            parts.append(f"{s} p50 {percentile_ms(v, 50):.1f} ms p95 {percentile_ms(v, 95):.1f} ms")
+        fps = self.frames / wall_s if wall_s > 0 else 0.0
+        return "; ".join(parts) + f"; {fps:.1f} fps"
+
+
+# --- benchmark ----------------------------------------------------------------------
+def synthetic_frame(seed: int = 0) -> np.ndarray:
+    """A full 480x640 depth frame (metres): table plane, a raised towel, some missing readings."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.mgrid[0:480, 0:640].astype(np.float32)
+    depth = 1.1 + 0.0002 * rows + rng.normal(0, 0.002, (480, 640)).astype(np.float32)
+    towel = (np.abs(rows - 250) + 0.6 * np.abs(cols - 330)) < 110
+    depth[towel] -= 0.03
+    depth[rng.random((480, 640)) < 0.01] = 0.0
+    return depth.astype(np.float32)
+
+
+def bench(ckpt: str | None, frames: int, precisions: Sequence[str], backends: Sequence[str],
+          warmup: int = 2, features: int = 256, input_size: int = 495) -> list[dict]:
+    """Latency per frame (ms, p50/p95 per stage) and fps for each backend x precision."""
+    import tempfile
+
+    from utils.export import export_onnx
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if ckpt is None:
+            ckpt = str(Path(tmp) / "report_size.pth")
+            save_report_size_checkpoint(ckpt, features, input_size)
+        onnx_path = Path(tmp) / "model.onnx"
+        if "onnx" in backends:
+            export_onnx(ckpt, onnx_path, verify=False)
+        depth = synthetic_frame()
+        rows = []
+        for backend in backends:
+            for precision in (precisions if backend == "torch" else ["fp32"]):
+                det = CornerDetector.from_checkpoint(ckpt, backend=backend, onnx_path=onnx_path,
+                                                     precision=precision)
+                for _ in range(warmup):
+                    det.detect(depth)
+                log = LatencyLog()
+                t0 = time.perf_counter()
+                for _ in range(frames):
+                    log.add(det.detect(depth).timings)
+                wall = time.perf_counter() - t0
+                row = {"backend": backend, "precision": precision, "frames": frames, "fps": frames / wall}
+                for s, v in log.stages.items():
+                    row[f"{s}_p50"], row[f"{s}_p95"] = percentile_ms(v, 50), percentile_ms(v, 95)
+                rows.append(row)
+                print(f"{backend}/{precision}: " + log.summary(wall), file=sys.stderr)
+    return rows
+
+
+def save_report_size_checkpoint(path: str | Path, features: int = 256, input_size: int = 495) -> None:
+    """A randomly initialised checkpoint of the report's model size (timing does not depend on weights)."""
+    from models.hourglass import build_model
+    from utils.checkpoint import save_checkpoint
+    from utils.config import Config
+
+    cfg = Config(features=features, input_size=input_size)
+    torch.manual_seed(0)
+    model = build_model(cfg.model_config())
+    save_checkpoint(path, {"model_state_dict": model.state_dict(), "model_config": cfg.model_config(),
+                           "data_config": cfg.data_config()})
+
+
+def bench_table(rows: list[dict]) -> str:
+    """Markdown table of :func:`bench` rows."""
+    head = ("| backend | precision | preprocess p50 / p95 (ms) | network p50 / p95 (ms) | peaks p50 / p95 (ms) "
+            "| total p50 / p95 (ms) | throughput |")
+    lines = [head, "|" + "---|" * 7]
+    for r in rows:
+        cells = [f"{r[f'{s}_p50']:.1f} / {r[f'{s}_p95']:.1f}" for s in (*STAGES, "total")]
+        lines.append(f"| {r['backend']} | {r['precision']} | " + " | ".join(cells) + f" | {r['fps']:.1f} fps |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m utils.inference", description="Latency benchmark of the detector")
+    ap.add_argument("--bench", action="store_true", help="run the benchmark (the only action)")
+    ap.add_argument("--ckpt", default=None, help="checkpoint (default: random weights of the report's size)")
+    ap.add_argument("--frames", type=int, default=10, help="timed frames per configuration")
+    ap.add_argument("--precisions", default="fp32,bf16", help="torch precisions, comma separated")
+    ap.add_argument("--backends", default="torch,onnx", help="backends, comma separated")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    ap.add_argument("--features", type=int, default=256, help="without --ckpt: model width")
+    ap.add_argument("--input_size", type=int, default=495, help="without --ckpt: network input side")
+    args = ap.parse_args(argv)
+    if not args.bench:
+        ap.error("nothing to do; pass --bench")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows = bench(args.ckpt, args.frames, args.precisions.split(","), args.backends.split(","),
+                 features=args.features, input_size=args.input_size)
+    import os
+    import platform
+
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
+               platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
+    what = args.ckpt or f"random weights, features {args.features}, input {args.input_size}"
+    print(f"{time.strftime('%Y-%m-%d')}, {cpu}, {os.cpu_count()} cores, torch {torch.__version__} "
+          f"({torch.get_num_threads()} threads), load average {os.getloadavg()[0]:.1f}; {what}")
+    print(bench_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
