@@ -58,9 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--compare", default=None, help="second checkpoint, overlaid in green (first in red)")
     ap.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="inference engine")
     ap.add_argument("--onnx", default=None, help="ONNX model for --backend onnx (python -m utils.export)")
-    ap.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="fp32",
+    ap.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                     help="torch backend: bf16 autocast + channels_last on CPUs with native bf16; fp16/bf16 on CUDA")
-    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu", help="torch backend device")
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                    help="torch backend device (auto: CUDA when present)")
     ap.add_argument("--max_frames", type=int, default=0, help="stop after N frames (0 = whole source)")
     ap.add_argument("--depth_topic", default=None, help="bag/ROS depth topic (default hw_ then sw_registered)")
     ap.add_argument("--rgb_topic", default=None, help="bag/ROS RGB topic (default /camera/rgb/image_rect_color)")

@@ -214,8 +214,15 @@ def _fold(sim: TowelSim, rng: np.random.Generator) -> dict:
         k = corners.index((r, c))
         step = (1 if rng.uniform() < 0.5 else 3) if u < 0.45 else 2
         other = corners[(k + step) % 4]
-        sd = 0.004 if rng.uniform() < 0.65 else 0.015
-        target_xy = p[sim.vid(*other), :2] + rng.normal(0, sd, 2)
+        corner_xy = p[sim.vid(*other), :2]
+        out_dir = corner_xy - p[:, :2].mean(0)
+        out_dir /= max(float(np.linalg.norm(out_dir)), 1e-9)
+        if rng.uniform() < 0.65:
+            # a little past the corner: the flap covers the lower tape, as a hand-laid fold does
+            target_xy = corner_xy + rng.uniform(0.008, 0.016) * out_dir + rng.normal(0, 0.003, 2)
+        else:
+            # a little short of it: both tapes stay in view, a few pixels apart
+            target_xy = corner_xy - rng.uniform(0.005, 0.025) * out_dir + rng.normal(0, 0.004, 2)
         kind = "half" if step != 2 else "diagonal"
     else:
         # across a random line near the centre

@@ -52,13 +52,13 @@ class GenParams:
     height_jitter: float = 0.03  # uniform +- metres
     tilt_deg: float = 2.5  # sd of the camera tilt about each image axis
     length_range: tuple[float, float] = (0.45, 0.55)  # towel's long side, metres
-    width_range: tuple[float, float] = (0.35, 0.42)  # towel's short side, metres
+    width_range: tuple[float, float] = (0.31, 0.39)  # towel's short side, metres
     tape_range: tuple[float, float] = (0.02, 0.03)  # tape side, metres
     yaw_sd_deg: float = 6.0  # towels lie roughly along the image rows, long side across
     # where the towel's centre lands, as a fraction of the crop (rows, cols)
     centre_box: tuple[float, float, float, float] = (0.36, 0.64, 0.30, 0.70)
-    state_mix: dict = field(default_factory=lambda: {"flat": 0.05, "fold1": 0.30, "fold2": 0.20,
-                                                     "crumple": 0.45})
+    state_mix: dict = field(default_factory=lambda: {"flat": 0.03, "fold1": 0.30, "fold2": 0.20,
+                                                     "crumple": 0.47})
     physics_spacing: float = 0.02  # physics mesh spacing, metres
     physics_timestep: float = 0.02
     procedural_spacing: float = 0.01

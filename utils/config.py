@@ -170,3 +170,18 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, set[str]]:
     given = {a.split("=")[0][2:] for a in (argv if argv is not None else __import__("sys").argv[1:])
              if a.startswith("--")}
     return Config(**vars(ns)), given
+
+
+def flags_markdown() -> str:
+    """The flag table of the README, made from the parser so it cannot drift."""
+    rows = ["| flag | default | meaning |", "|---|---|---|"]
+    for a in build_parser()._actions:
+        if not a.option_strings or a.dest == "help":
+            continue
+        choices = f" ({'/'.join(a.choices)})" if a.choices else ""
+        rows.append(f"| `{a.option_strings[0]}` | `{a.default}` | {a.help}{choices} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(flags_markdown())

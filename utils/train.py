@@ -86,7 +86,10 @@ class CheckpointWriter:
 
     def save_on_interrupt(self, resumed_from: str) -> None:
         """Ctrl-C: finish the last completed epoch's checkpoint if it was being written, and say where it is."""
-        old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this write short
+        try:  # a second Ctrl-C must not cut this write short (only the main thread may set handlers)
+            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        except ValueError:
+            old = None
         try:
             if self.pending is not None:
                 self.save_epoch(*self.pending)
@@ -99,7 +102,8 @@ class CheckpointWriter:
             else:
                 print("interrupted before the first epoch completed; no checkpoint written", file=sys.stderr)
         finally:
-            signal.signal(signal.SIGINT, old)
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
 
     def _claim(self, path: Path) -> None:
         if path in self.mine or not path.exists():

@@ -23,6 +23,17 @@ def gray(x: np.ndarray) -> np.ndarray:
     return np.repeat(g[..., None], 3, axis=-1)
 
 
+def depth_display(depth: np.ndarray) -> np.ndarray:
+    """Depth stretched over its valid range for viewing, near bright, no reading black."""
+    d = np.nan_to_num(np.asarray(depth, dtype=np.float32))
+    valid = d > 0
+    if not valid.any():
+        return np.zeros_like(d)
+    lo, hi = float(d[valid].min()), float(d[valid].max())
+    out = np.where(valid, (hi - d) / (hi - lo) * 0.8 + 0.2 if hi > lo else 1.0, 0.0)
+    return out.astype(np.float32)
+
+
 def heatmap_to_image_frame(heat: np.ndarray, geom: Letterbox, shape: tuple[int, int]) -> np.ndarray:
     """Cut the image's part out of the square input-frame heatmap and resize it to ``shape``."""
     h, w = shape
@@ -51,9 +62,10 @@ def output_panel(depth01: np.ndarray, heat: np.ndarray, rgb: np.ndarray | None, 
     """The --save_imgs picture: depth | network output | RGB (or depth) with the top 4 peaks."""
     top = float(np.max(heat)) if heat.size else 0.0
     hm = afmhot(heat / top if top > 0 else heat)
-    base = rgb if rgb is not None else gray(depth01)
+    dview = gray(depth_display(depth01))
+    base = rgb if rgb is not None else dview
     sep = np.full((depth01.shape[0], 4, 3), 255, dtype=np.uint8)
-    return np.concatenate([gray(depth01), sep, hm, sep, draw_peaks(base, peaks, corners=corners)], axis=1)
+    return np.concatenate([dview, sep, hm, sep, draw_peaks(base, peaks, corners=corners)], axis=1)
 
 
 def input_preview(x: np.ndarray) -> np.ndarray:

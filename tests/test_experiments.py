@@ -1,0 +1,24 @@
+"""The experiment grid in --quick mode: every run trains, and the table, CSVs and plots are written."""
+
+from __future__ import annotations
+
+import csv
+
+from tests.tiny_data import write_dataset
+from utils.experiments import GRID, main
+
+
+def test_quick_grid_writes_table_histories_and_plots(tmp_path, capsys):
+    data = write_dataset(tmp_path / "data", 4, 2, seed=21)
+    out = tmp_path / "results"
+    assert main(["--quick", "--data_dir", str(data), "--out", str(out)]) == 0
+    table = (out / "results.md").read_text()
+    for name, _, _ in GRID:
+        assert f"| {name} |" in table
+        with open(out / "runs" / name / "history.csv") as f:
+            rows = list(csv.DictReader(f))
+        assert [int(r["epoch"]) for r in rows] == [0, 1]
+        assert all(float(r["train_loss"]) > 0 for r in rows)
+        assert (out / "runs" / name / "checkpoints" / "best_ckpt" / "model.pth").is_file()
+    assert "54.830 | 97.727 | 79.804 | 41.202 | 14.815" in table
+    assert (out / "loss.png").stat().st_size > 1000 and (out / "metrics.png").stat().st_size > 1000
