@@ -7,8 +7,19 @@ import pytest
 import tifffile
 from PIL import Image
 
-from data.format import (CROP_SHAPE, DEFAULT_CROP, CropBox, DatasetError, crop_frame, format_corners_csv,
-                         natural_key, parse_corners_csv, read_corners_csv, read_depth, read_rgb)
+from data.format import (
+    CROP_SHAPE,
+    DEFAULT_CROP,
+    CropBox,
+    DatasetError,
+    crop_frame,
+    format_corners_csv,
+    natural_key,
+    parse_corners_csv,
+    read_corners_csv,
+    read_depth,
+    read_rgb,
+)
 
 
 def test_csv_any_order_fixed_output_order():

@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from utils.metrics import (ImageScore, find_peaks, find_peaks_torch, format_report_line, match_peaks,
-                           score_image, summarize)
+from utils.metrics import (
+    ImageScore,
+    find_peaks,
+    find_peaks_torch,
+    format_report_line,
+    match_peaks,
+    score_image,
+    summarize,
+)
 from utils.targets import gaussian_heatmap
 
 NAN = [np.nan, np.nan]
