@@ -26,6 +26,9 @@ class Cloth:
     width: float  # side along v (the grid's rows), metres
     tape: float  # side of the square corner tapes, metres
     info: dict = field(default_factory=dict)  # how the state was made, for meta.json
+    # per corner: does its tape also wrap round onto the back face? (else the top face only,
+    # so a flipped-over corner shows bare cloth)
+    tape_back: tuple[bool, bool, bool, bool] = (True, True, True, True)
 
     @property
     def grid(self) -> tuple[int, int]:

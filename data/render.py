@@ -189,7 +189,14 @@ def render(cloth: Cloth, cam: Camera) -> Render:
     n_px = np.einsum("nk,nkd->nd", b, nrm[tri])
     n_px /= np.maximum(np.linalg.norm(n_px, axis=-1, keepdims=True), 1e-12)
     tape = np.full(shape, -1, np.int64)
-    tape.ravel()[pix] = tape_of_uv(uv_px, cloth.length, cloth.width, cloth.tape)
+    ids = tape_of_uv(uv_px, cloth.length, cloth.width, cloth.tape)
+    back = np.array(cloth.tape_back, bool)
+    if not back.all():
+        # a tape stuck on the top face only (normal +z when flat): seen from its back,
+        # the corner shows bare cloth
+        front = n_px @ -cam.rot[2] > 0
+        ids = np.where(front | (ids < 0) | back[np.maximum(ids, 0)], ids, -1)
+    tape.ravel()[pix] = ids
     seen = np.zeros(shape, bool)
     seen.ravel()[pix] = True
     full_depth = table.copy()
@@ -209,7 +216,12 @@ def tape_footprint(cloth: Cloth, cam: Camera, k: int) -> int:
     rcz = cam.project(cloth.verts.reshape(-1, 3))
     _, f, b, _ = rasterize_sparse(rcz, sub, (cam.height_px, cam.width_px))
     uv_px = np.einsum("nk,nkd->nd", b, uv[sub[f]])
-    return int(np.count_nonzero(tape_of_uv(uv_px, cloth.length, cloth.width, cloth.tape) == k))
+    ids = tape_of_uv(uv_px, cloth.length, cloth.width, cloth.tape)
+    if not cloth.tape_back[k]:
+        nrm = vertex_normals(cloth.verts).reshape(-1, 3)
+        n_px = np.einsum("nk,nkd->nd", b, nrm[sub[f]])
+        ids = np.where(n_px @ -cam.rot[2] > 0, ids, -1)
+    return int(np.count_nonzero(ids == k))
 
 
 def shade_rgb(rend: Render, towel_rgb: np.ndarray, table_rgb: np.ndarray, light: np.ndarray,

@@ -207,12 +207,12 @@ def _fold(sim: TowelSim, rng: np.random.Generator) -> dict:
     start = p[v].copy()
     corners = [(0, 0), (0, sim.nx - 1), (sim.ny - 1, sim.nx - 1), (sim.ny - 1, 0)]
     u = rng.uniform()
-    if (r, c) in corners and u < 0.75:
+    if (r, c) in corners and u < 0.7:
         # lay the corner on the neighbouring corner (fold in half) or on the opposite one
         # (fold along the diagonal); mostly precisely, so the lower tape is covered,
         # sometimes a little off, so that two corners lie a few pixels apart
         k = corners.index((r, c))
-        step = (1 if rng.uniform() < 0.5 else 3) if u < 0.45 else 2
+        step = (1 if rng.uniform() < 0.5 else 3) if u < 0.3 else 2
         other = corners[(k + step) % 4]
         corner_xy = p[sim.vid(*other), :2]
         out_dir = corner_xy - p[:, :2].mean(0)

@@ -57,12 +57,15 @@ class GenParams:
     yaw_sd_deg: float = 6.0  # towels lie roughly along the image rows, long side across
     # where the towel's centre lands, as a fraction of the crop (rows, cols)
     centre_box: tuple[float, float, float, float] = (0.36, 0.64, 0.30, 0.70)
-    state_mix: dict = field(default_factory=lambda: {"flat": 0.03, "fold1": 0.30, "fold2": 0.20,
-                                                     "crumple": 0.47})
+    state_mix: dict = field(default_factory=lambda: {"flat": 0.08, "fold1": 0.35, "fold2": 0.12,
+                                                     "crumple": 0.45})
     physics_spacing: float = 0.02  # physics mesh spacing, metres
     physics_timestep: float = 0.02
     procedural_spacing: float = 0.01
     max_attempts: int = 30
+    # chance that a corner's tape wraps round onto the back face (else top face only);
+    # calibrates how often a flipped corner still counts as visible
+    tape_back_prob: float = 0.5
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -146,6 +149,7 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
     yaw = float(np.radians(rng.normal(0, params.yaw_sd_deg)) + math.pi * rng.integers(0, 2))
     cloth = _make_cloth(params, kind, length, width, tape, rng)
     cloth.verts = place(cloth.verts, yaw, (float(centre_xy[0]), float(centre_xy[1])))
+    cloth.tape_back = tuple(bool(b) for b in rng.uniform(size=4) < params.tape_back_prob)
 
     rend = render(cloth, cam)
     depth = apply_sensor(rend.depth, params.fx, rng, SensorParams())
@@ -165,7 +169,7 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
         "attempt": attempt,
         "state": _round(cloth.info),
         "towel": {"length": round(length, 6), "width": round(width, 6), "tape": round(tape, 6),
-                  "grid": list(cloth.grid), "yaw": round(yaw, 6),
+                  "grid": list(cloth.grid), "yaw": round(yaw, 6), "tape_back": list(cloth.tape_back),
                   "centre_xy": [round(float(v), 6) for v in centre_xy]},
         "camera": cam.to_dict(),
         "colours": {"towel": np.round(towel_rgb, 3).tolist(), "table": np.round(table_rgb, 3).tolist(),

@@ -198,6 +198,7 @@ def test_resume_after_kill_gives_same_files(small_dataset, tmp_path):
         time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    assert not (out / "meta.json").exists(), "the run finished before it could be killed"
     # nothing half-written is visible: every sample is either complete or absent
     for split in ("train_dataset", "val_dataset"):
         for csv in (out / split).glob("*.csv"):

@@ -241,6 +241,26 @@ def bench_training(args, device: torch.device, rows: list[Row]) -> dict:
     return rates
 
 
+def _loader_dataset(root: Path, n: int) -> Path:
+    """Towel-like samples (tests/tiny_data.py) at the real crop size; corners outside the frame redrawn."""
+    from data.format import CROP_SHAPE, write_corners_csv, write_depth_tif
+    from tests.tiny_data import make_sample
+
+    rng = np.random.default_rng(0)
+    d = root / "train_dataset"
+    d.mkdir(parents=True, exist_ok=True)
+    i = 0
+    while i < n:
+        depth, _, labels = make_sample(rng, CROP_SHAPE)
+        vis = labels[np.isfinite(labels).all(axis=1)]
+        if (vis < 0).any() or (vis[:, 0] > CROP_SHAPE[0] - 1).any() or (vis[:, 1] > CROP_SHAPE[1] - 1).any():
+            continue
+        write_depth_tif(d / f"image{i}.tif", depth, "uint16")
+        write_corners_csv(d / f"image{i}.csv", labels)
+        i += 1
+    return root
+
+
 def bench_loader(args, rows: list[Row], rates: dict, tmp: Path) -> None:
     """Samples per second of the real data pipeline (DEC channels, augmentation on), batch 4."""
     from utils.config import Config
@@ -248,9 +268,7 @@ def bench_loader(args, rows: list[Row], rates: dict, tmp: Path) -> None:
 
     data = Path(args.data_dir) if args.data_dir else None
     if data is None or not (data / "train_dataset").is_dir():
-        from tests.tiny_data import write_dataset
-
-        data = write_dataset(tmp / "data", n_train=args.loader_samples, n_val=1, seed=0)
+        data = _loader_dataset(tmp / "data", args.loader_samples)
     batch = 4
     for size in args.train_sizes:
         for workers in (0, 2):
@@ -323,6 +341,15 @@ def bench_memory(args, rows: list[Row]) -> None:
         mb = json.loads(r.stdout.strip().splitlines()[-1])["peak_rss_mb"]
         rows.append(Row("memory", "training process peak RSS", 495, 4, prec, math_nan(), math_nan(),
                         args.mem_steps, mb, "MB", f"{args.mem_steps} steps, fresh process, {dt:.0f} s"))
+
+
+def _progress(rows: list[Row]) -> None:
+    """Rows so far, on stderr: a run cut short still shows what it measured."""
+    for r in rows[getattr(_progress, "done", 0):]:
+        print(f"  {r.section:9s} {r.case:32s} {r.input:4d} b{r.batch} {r.precision:11s} "
+              f"{r.median_ms:9.1f} ms  {'' if r.value is None else f'{r.value:.2f} {r.unit}'}", file=sys.stderr,
+              flush=True)
+    _progress.done = len(rows)
 
 
 def cpu_model() -> str:
@@ -446,10 +473,14 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         bench_inference(args, device, rows, tmp)
+        _progress(rows)
         rates = bench_training(args, device, rows)
+        _progress(rows)
         if device.type == "cpu":
             bench_loader(args, rows, rates, tmp)
+            _progress(rows)
             bench_memory(args, rows)
+            _progress(rows)
         bench_peaks(args, rows)
     meta["load_after"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     meta["seconds"] = round(time.time() - t0, 1)

@@ -54,7 +54,10 @@ def find_peaks_torch(heatmaps: torch.Tensor, min_distance: float = 19, rel_thres
     if x.dim() == 4:
         x = x[:, 0]
     r = int(np.ceil(min_distance))
-    pooled = F.max_pool2d(x[:, None], 2 * r + 1, stride=1, padding=r)[:, 0]
+    # a square window's maximum is separable: two 1-D pools cost O(2k) per pixel instead of O(k^2)
+    k = 2 * r + 1
+    pooled = F.max_pool2d(F.max_pool2d(x[:, None], (k, 1), stride=1, padding=(r, 0)), (1, k), stride=1,
+                          padding=(0, r))[:, 0]
     top = x.flatten(1).max(dim=1).values
     mask = (x == pooled) & (x >= rel_threshold * top[:, None, None]) & (top[:, None, None] > 0)
     out = []

@@ -1,0 +1,119 @@
+"""The fast paths give the results of the slow ones: torch peaks, bf16 evaluation, folded BatchNorm,
+and metrics at a smaller input size still in cropped-frame pixels."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from data.dataset import collate
+from models.hourglass import StackedHourglass, fold_batchnorm
+from tests.tiny_data import write_dataset
+from utils.config import Config
+from utils.engine import EvalSettings, evaluate, heatmap_loss, peaks_in_image_frame, score_batch
+from utils.metrics import find_peaks, find_peaks_torch, summarize
+from utils.runtime import cpu_has_fast_bf16, memory_format
+from utils.setup import make_dataset, make_loader, model_from_config
+
+
+def _same_peaks(heat: np.ndarray, md: float, thr: float) -> None:
+    got = find_peaks_torch(torch.from_numpy(heat)[:, None], md, thr)
+    for h, (pk, val) in zip(heat, got):
+        ref_pk, ref_val = find_peaks(h, md, thr)
+        np.testing.assert_array_equal(pk, ref_pk)
+        np.testing.assert_array_equal(val, ref_val)
+
+
+@pytest.mark.parametrize("md", [1, 3, 5.5, 19])
+@pytest.mark.parametrize("quantise", [False, True])
+def test_torch_peaks_equal_reference_on_random_heatmaps(md: float, quantise: bool) -> None:
+    rng = np.random.default_rng(int(md * 10) + quantise)
+    heat = rng.random((5, 47, 61)).astype(np.float32)
+    if quantise:  # many ties and plateaus
+        heat = np.round(heat * 6) / 6
+    heat[1] *= -1  # all non-positive: no peaks
+    heat[2] = 0.0
+    _same_peaks(heat, md, 0.1)
+    _same_peaks(heat, md, 0.7)
+
+
+def test_torch_peaks_equal_reference_on_hand_built_heatmaps() -> None:
+    h = np.zeros((6, 40, 50), dtype=np.float32)
+    h[0, 10, 10] = h[0, 30, 40] = 1.0  # two separate peaks
+    h[1, 5, 5:8] = 0.9  # a flat ridge: equal maxima, thinned to the first in raster order
+    h[2, 0, 0], h[2, 39, 49] = 0.5, 0.6  # on the borders
+    h[3, 20, 20], h[3, 20, 24] = 1.0, 0.95  # closer than min_distance: one survives
+    h[4, 20, 20], h[4, 2, 2] = 1.0, 0.05  # the second is under the relative threshold
+    h[5] = np.nan  # no finite maximum: no peaks
+    _same_peaks(h, 5, 0.1)
+    got = find_peaks_torch(torch.from_numpy(h), 5, 0.1)
+    assert got[0][0].tolist() == [[10, 10], [30, 40]]
+    assert got[1][0].tolist() == [[5, 5]]
+    assert got[3][0].tolist() == [[20, 20]] and got[4][0].tolist() == [[20, 20]] and len(got[5][0]) == 0
+
+
+def test_folded_batchnorm_gives_the_same_heatmaps() -> None:
+    torch.manual_seed(0)
+    m = StackedHourglass(stacks=2, features=16).eval()
+    for mod in m.modules():  # BatchNorm statistics as after training, not the identity
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.2, 0.2)
+            mod.running_var.uniform_(0.5, 2.0)
+            mod.weight.data.uniform_(0.5, 1.5)
+    x = torch.randn(2, 3, 96, 96)
+    with torch.no_grad():
+        for a, b in zip(m(x), fold_batchnorm(m)(x)):
+            torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.skipif(not cpu_has_fast_bf16(), reason="bf16 evaluation is the CPU fast path only with AVX512-BF16/AMX")
+def test_bf16_evaluation_matches_fp32_within_one_point(tmp_path: Path) -> None:
+    """A small model trained here (overfitted on 3 images on purpose, so its heatmaps have real peaks)
+    scores the same in fp32, in bf16 autocast and in the folded bf16 fast path."""
+    data = write_dataset(tmp_path / "data", n_train=3, n_val=1, seed=2)
+    cfg = Config(data_dir=str(data), input_size=96, augment=False, batch_size=1, features=16, stacks=2)
+    ds = make_dataset(cfg, "train", train=False)
+    batch = collate([ds[i] for i in range(len(ds))])
+    torch.manual_seed(0)
+    model = model_from_config(cfg)
+    opt = torch.optim.RMSprop(model.parameters(), lr=2.5e-3)
+    model.train()
+    for _ in range(200):
+        loss = heatmap_loss(model(batch["image"]), batch["target"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    dev = torch.device("cpu")
+    fast = fold_batchnorm(model).to(torch.bfloat16)
+    out = {}
+    for name, m, prec in (("fp32", model, "fp32"), ("bf16", model, "bf16"), ("fast", fast, "bf16")):
+        mem = memory_format(prec, dev)
+        loader = make_loader(ds, cfg, shuffle=False, device=dev)
+        out[name] = evaluate(m.to(memory_format=mem), loader, dev, prec, "all", EvalSettings(),
+                             show_progress=False, mem_format=mem).summary
+    assert out["fp32"]["recall"] >= 50, out["fp32"]  # it found corners: the comparison means something
+    for name in ("bf16", "fast"):
+        for k in ("recall", "precision1", "precision2", "precision3", "precision4"):
+            a, b = out["fp32"][k], out[name][k]
+            assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1.0, (name, k, a, b)
+
+
+def test_metrics_at_smaller_inputs_are_in_crop_pixels(tmp_path: Path) -> None:
+    """Perfect heatmaps (the targets) at input 128 and 256 score the same, with peaks in crop pixels."""
+    data = write_dataset(tmp_path / "data", n_train=1, n_val=4, seed=3)
+    for size in (128, 256):
+        cfg = Config(data_dir=str(data), input_size=size, augment=False, batch_size=4)
+        batch = next(iter(make_loader(make_dataset(cfg, "val", train=False), cfg, False, torch.device("cpu"))))
+        ev = EvalSettings()
+        summary = summarize(score_batch(batch["target"], batch, ev))
+        assert summary["recall"] == 100.0 and summary["precision1"] == 100.0, (size, summary)
+        for (p, _), c in zip(peaks_in_image_frame(batch["target"], batch["geom"], ev), batch["corners"]):
+            vis = c[torch.isfinite(c).all(dim=1)].numpy()
+            # each visible corner has a peak within about one input pixel (~3.9 crop px at 128, ~1.9 at 256)
+            d = np.hypot(*(p[:, None, :] - vis[None]).transpose(2, 0, 1)).min(axis=0)
+            assert d.max() <= 495 / size + 1.0, (size, d)
+            assert p[:, 0].max() < 304 and p[:, 1].max() < 496  # the crop frame, not the input's
