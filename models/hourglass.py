@@ -105,11 +105,14 @@ class StackedHourglass(nn.Module):
         outs = []
         for s in self.stacks:
             y = s.fc(s.res(s.hourglass(x)))
-            score = s.score(y)
+            # the heatmap head runs in its weights' dtype (fp32 unless cast) even under autocast:
+            # a bf16 heatmap has 8 mantissa bits, enough to reorder near-equal peaks
+            with torch.autocast(device_type=y.device.type, enabled=False):
+                score = s.score(y.to(s.score.weight.dtype))
+                heat = self.to_corner(score) if self.to_corner is not None else score
+                outs.append(F.interpolate(heat, size=size, mode="bilinear", align_corners=False))
             if s.remap_features is not None:
-                x = x + s.remap_features(y) + s.remap_score(score)
-            heat = self.to_corner(score) if self.to_corner is not None else score
-            outs.append(F.interpolate(heat, size=size, mode="bilinear", align_corners=False))
+                x = x + s.remap_features(y) + s.remap_score(score.to(s.remap_score.weight.dtype)).to(x.dtype)
         return outs
 
 
@@ -228,4 +231,14 @@ def fold_batchnorm(model: StackedHourglass) -> StackedHourglass:
     for s in m.stacks:
         _fold(s.fc[0], s.fc[1])
         s.fc[1] = nn.Identity()
+    return m
+
+
+def fast_inference_model(model: StackedHourglass, dtype: torch.dtype = torch.bfloat16) -> StackedHourglass:
+    """BatchNorm folded, weights in ``dtype``, channels_last; the heatmap heads stay fp32."""
+    m = fold_batchnorm(model).to(dtype).to(memory_format=torch.channels_last)
+    for s in m.stacks:
+        s.score.float()
+    if m.to_corner is not None:
+        m.to_corner.float()
     return m

@@ -3,21 +3,19 @@ and metrics at a smaller input size still in cropped-frame pixels."""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from data.dataset import collate
 from models.hourglass import StackedHourglass, fold_batchnorm
 from tests.tiny_data import write_dataset
 from utils.config import Config
-from utils.engine import EvalSettings, evaluate, heatmap_loss, peaks_in_image_frame, score_batch
+from utils.engine import EvalSettings, peaks_in_image_frame, score_batch
 from utils.metrics import find_peaks, find_peaks_torch, summarize
-from utils.runtime import cpu_has_fast_bf16, memory_format
-from utils.setup import make_dataset, make_loader, model_from_config
+from utils.runtime import cpu_has_fast_bf16
+from utils.setup import make_dataset, make_loader
 
 
 def _same_peaks(heat: np.ndarray, md: float, thr: float) -> None:
@@ -71,37 +69,6 @@ def test_folded_batchnorm_gives_the_same_heatmaps() -> None:
 
 
 @pytest.mark.skipif(not cpu_has_fast_bf16(), reason="bf16 evaluation is the CPU fast path only with AVX512-BF16/AMX")
-def test_bf16_evaluation_matches_fp32_within_one_point(tmp_path: Path) -> None:
-    """A small model trained here (overfitted on 3 images on purpose, so its heatmaps have real peaks)
-    scores the same in fp32, in bf16 autocast and in the folded bf16 fast path."""
-    data = write_dataset(tmp_path / "data", n_train=3, n_val=1, seed=2)
-    cfg = Config(data_dir=str(data), input_size=96, augment=False, batch_size=1, features=16, stacks=2)
-    ds = make_dataset(cfg, "train", train=False)
-    batch = collate([ds[i] for i in range(len(ds))])
-    torch.manual_seed(0)
-    model = model_from_config(cfg)
-    opt = torch.optim.RMSprop(model.parameters(), lr=2.5e-3)
-    model.train()
-    for _ in range(200):
-        loss = heatmap_loss(model(batch["image"]), batch["target"])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    dev = torch.device("cpu")
-    fast = fold_batchnorm(model).to(torch.bfloat16)
-    out = {}
-    for name, m, prec in (("fp32", model, "fp32"), ("bf16", model, "bf16"), ("fast", fast, "bf16")):
-        mem = memory_format(prec, dev)
-        loader = make_loader(ds, cfg, shuffle=False, device=dev)
-        out[name] = evaluate(m.to(memory_format=mem), loader, dev, prec, "all", EvalSettings(),
-                             show_progress=False, mem_format=mem).summary
-    assert out["fp32"]["recall"] >= 50, out["fp32"]  # it found corners: the comparison means something
-    for name in ("bf16", "fast"):
-        for k in ("recall", "precision1", "precision2", "precision3", "precision4"):
-            a, b = out["fp32"][k], out[name][k]
-            assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1.0, (name, k, a, b)
-
-
 def test_metrics_at_smaller_inputs_are_in_crop_pixels(tmp_path: Path) -> None:
     """Perfect heatmaps (the targets) at input 128 and 256 score the same, with peaks in crop pixels."""
     data = write_dataset(tmp_path / "data", n_train=1, n_val=4, seed=3)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import main as cli
+from models.hourglass import fast_inference_model
 from tests.tiny_data import write_dataset
 from utils.checkpoint import read_checkpoint
 from utils.config import Config
@@ -55,7 +56,8 @@ def test_checkpoint_contents(tmp_path):
 
 
 def test_tiny_model_learns_its_training_samples(tmp_path):
-    """A 32-feature hourglass at 128 px reaches 100% 1-precision on 4 samples (eval mode)."""
+    """A 32-feature hourglass at 128 px reaches 100% 1-precision on 4 samples (eval mode), and its
+    metrics in bf16 equal fp32's within 1 percentage point."""
     data = write_dataset(tmp_path / "data", 4, 1, seed=1)
     cfg = Config(data_dir=str(data), features=32, input_size=128, batch_size=1, augment=False, sigma=14,
                  lr=1e-3)
@@ -65,17 +67,22 @@ def test_tiny_model_learns_its_training_samples(tmp_path):
     model = model_from_config(cfg).to(memory_format=torch.channels_last)
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
     ev = EvalSettings()
-    best = 0.0
-    for epoch in range(80):
+    for epoch in range(60):  # a fixed schedule: the check below must not choose when to stop
         train_one_epoch(model, make_loader(ds, cfg, True, dev), opt, dev, "bf16", "all", ev, epoch,
                         mem_format=torch.channels_last, show_progress=False)
-        if epoch >= 10:
-            res = evaluate(model, make_loader(ds, cfg, False, dev), dev, "bf16", "all", ev, show_progress=False,
-                           mem_format=torch.channels_last)
-            best = res.summary["precision1"]
-            if best == 100.0:
-                break
+    res = evaluate(model, make_loader(ds, cfg, False, dev), dev, "bf16", "all", ev, show_progress=False,
+                   mem_format=torch.channels_last)
+    best = res.summary["precision1"]
     assert best == 100.0
+    # the trained model scores the same in fp32, bf16 autocast and the folded-BatchNorm bf16 path
+    loader = make_loader(ds, cfg, False, dev)
+    ref = evaluate(model.to(memory_format=torch.contiguous_format), loader, dev, "fp32", "all", ev,
+                   show_progress=False).summary
+    fast = fast_inference_model(model)
+    for m in (model.to(memory_format=torch.channels_last), fast):
+        got = evaluate(m, loader, dev, "bf16", "all", ev, show_progress=False, mem_format=torch.channels_last).summary
+        for k in ("recall", "precision1", "precision2", "precision3", "precision4"):
+            assert (np.isnan(ref[k]) and np.isnan(got[k])) or abs(ref[k] - got[k]) <= 1.0, (m is fast, k, ref, got)
 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:

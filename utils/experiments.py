@@ -31,8 +31,8 @@ GRID = (
 
 SCHEDULES = {
     # a CPU budget: input 256 (the 495 canvas scaled by 0.52), half-width model, bf16 where the CPU has it
-    "cpu": {"input_size": 256, "features": 128, "batch_size": 4, "num_epochs": 30, "lr": 5e-4, "lr_step": 20,
-            "precision": "auto", "workers": 2},
+    "cpu": {"input_size": 256, "features": 128, "batch_size": 4, "num_epochs": 20, "lr": 5e-4, "lr_step": 15,
+            "precision": "auto", "workers": 1},
     # the report's schedule (section 4): a GPU job
     "report": {"input_size": 495, "features": 256, "batch_size": 1, "num_epochs": 200, "lr": 5e-4, "lr_step": 30,
                "precision": "auto", "workers": 4},
@@ -129,35 +129,26 @@ def plot(out: Path, runs: list[str]) -> list[Path]:
     for name in runs:
         with open(out / "runs" / name / "history.csv") as f:
             hist[name] = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    panels = (("loss.png", ("train_loss", "training loss"), ("val_loss", "validation loss"), True),
+              ("metrics.png", ("val_recall", "validation recall (%)"), ("val_precision1", "validation 1-precision (%)"),
+               False))
     written = []
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for name, h in hist.items():
-        ep = [r["epoch"] + 1 for r in h]
-        axes[0].plot(ep, [r["train_loss"] for r in h], label=name)
-        axes[1].plot(ep, [r["val_loss"] for r in h], label=name)
-    for ax, t in zip(axes, ("training loss", "validation loss")):
-        ax.set_title(t)
-        ax.set_xlabel("epoch")
-        ax.set_yscale("log")
-        ax.legend()
-    fig.tight_layout()
-    written.append(out / "loss.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for name, h in hist.items():
-        ep = [r["epoch"] + 1 for r in h]
-        axes[0].plot(ep, [r["val_recall"] for r in h], label=name)
-        axes[1].plot(ep, [r["val_precision1"] for r in h], label=name)
-    for ax, t in zip(axes, ("validation recall (%)", "validation 1-precision (%)")):
-        ax.set_title(t)
-        ax.set_xlabel("epoch")
-        ax.set_ylim(0, 100)
-        ax.legend()
-    fig.tight_layout()
-    written.append(out / "metrics.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    for fname, left, right, log_scale in panels:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for ax, (key, title) in zip(axes, (left, right)):
+            for name, h in hist.items():
+                ax.plot([r["epoch"] + 1 for r in h], [r[key] for r in h], label=name)
+            ax.set_title(title)
+            ax.set_xlabel("epoch")
+            if log_scale:
+                ax.set_yscale("log")
+            else:
+                ax.set_ylim(0, 100)
+            ax.legend()
+        fig.tight_layout()
+        written.append(out / fname)
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
     return written
 
 
