@@ -49,9 +49,50 @@ def list_samples(split_dir: str | os.PathLike) -> list[SampleFiles]:
     return out
 
 
-def normalise_depth(depth_m: np.ndarray) -> np.ndarray:
-    """Divide by the maximum valid depth, as the report does; invalid pixels stay 0."""
-    return (depth_m / float(depth_m.max())).astype(np.float32)
+DEPTH_NORMS = ("max", "height")
+HEIGHT_RANGE_M = 0.08  # `height` mode: 0..8 cm above the table fills [0, 1]
+
+
+def table_plane(depth_m: np.ndarray, step: int = 8, iters: int = 3) -> np.ndarray:
+    """Depth of the table plane at every pixel, fitted to the valid readings.
+
+    Least squares on a subsampled grid, refitted on the points that lie on or behind the
+    plane (the towel is in front of it), so the cloth does not pull the fit.
+    """
+    h, w = depth_m.shape
+    rr, cc = np.mgrid[0:h:step, 0:w:step]
+    z = depth_m[::step, ::step]
+    keep = z > 0
+    a = np.stack([rr.ravel(), cc.ravel(), np.ones(rr.size)], axis=1).astype(np.float64)
+    zf = z.ravel().astype(np.float64)
+    sel = keep.ravel()
+    coef = np.zeros(3)
+    for _ in range(iters):
+        if sel.sum() < 3:
+            break
+        coef, *_ = np.linalg.lstsq(a[sel], zf[sel], rcond=None)
+        resid = (a @ coef) - zf  # > 0: in front of the plane
+        sel = keep.ravel() & (resid < 0.004)
+    rows = (coef[0] * np.arange(h, dtype=np.float32))[:, None]
+    cols = (coef[1] * np.arange(w, dtype=np.float32) + coef[2])[None, :]
+    return (rows + cols).astype(np.float32)
+
+
+def normalise_depth(depth_m: np.ndarray, mode: str = "max") -> np.ndarray:
+    """Depth in [0, 1] for the network; invalid pixels stay 0.
+
+    ``max`` divides by the maximum valid depth, as the report does. ``height`` gives the height
+    above the fitted table plane over ``HEIGHT_RANGE_M``: a towel a few millimetres thick is a
+    fraction of a percent of the depth at 1.6 m, lost in the 8-bit edge and contour channels,
+    but fills many grey levels as height.
+    """
+    if mode == "max":
+        return (depth_m / float(depth_m.max())).astype(np.float32)
+    if mode == "height":
+        valid = depth_m > 0
+        hgt = (table_plane(depth_m) - depth_m) / HEIGHT_RANGE_M
+        return np.where(valid, np.clip(hgt, 0.0, 1.0), 0.0).astype(np.float32)
+    raise ValueError(f"unknown depth normalisation {mode!r}; choose one of {', '.join(DEPTH_NORMS)}")
 
 
 @dataclass
@@ -64,6 +105,7 @@ class DataConfig:
     augment: bool = False
     rotate: float = 0.0
     seed: int = 0
+    depth_norm: str = "max"
 
 
 def augment(image: np.ndarray, corners: np.ndarray, rng: np.random.Generator, rotate_deg: float
@@ -139,7 +181,7 @@ class CornerDataset(Dataset):
     def _load_files(self, f: SampleFiles) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         rgb = None
         if self.cfg.depth:
-            image = normalise_depth(read_depth(f.depth, self.cfg.crop))
+            image = normalise_depth(read_depth(f.depth, self.cfg.crop), self.cfg.depth_norm)
         else:
             rgb = read_rgb(f.rgb, self.cfg.crop)
             image = rgb.astype(np.float32) / 255.0

@@ -299,7 +299,8 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
     else:
         import multiprocessing as mp
 
-        with mp.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
+        # spawn, not fork: a forked child inherits locks of the parent's OpenCV/OpenMP thread pools and can hang
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
             for _ in pool.imap_unordered(_worker, todo, chunksize=1):
                 bar.update(1)
     bar.close()

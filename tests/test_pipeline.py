@@ -186,3 +186,19 @@ def test_natural_order_and_errors(tmp_path):
     assert [s.name for s in list_samples(d)] == ["image1", "image2", "image10"]
     with pytest.raises(DatasetError, match="no depth file"):
         CornerDataset(d, DataConfig(crop=DEFAULT_CROP))
+
+
+def test_height_normalisation_removes_a_tilted_table():
+    from data.dataset import HEIGHT_RANGE_M, normalise_depth
+
+    r, c = np.mgrid[0:120, 0:160]
+    depth = (1.5 + 0.001 * r + 0.0005 * c).astype(np.float32)  # a tilted table
+    depth[40:60, 50:90] -= 0.02  # a 2 cm thick patch of cloth
+    depth[0, 0] = 0.0  # no reading
+    h = normalise_depth(depth, "height")
+    assert h[0, 0] == 0.0
+    np.testing.assert_allclose(h[45, 60], 0.02 / HEIGHT_RANGE_M, atol=1e-3)
+    assert np.abs(h[100:, 100:]).max() < 1e-3  # the table itself is at height 0
+    assert normalise_depth(depth, "max").max() == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        normalise_depth(depth, "bogus")

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, fields
 from data.format import CANVAS, DEFAULT_CROP
 
 MODEL_KEYS = ("channels", "depth", "stacks", "blocks", "features", "joints")
-DATA_KEYS = ("crop", "input_size", "sigma", "channels", "depth")
+DATA_KEYS = ("crop", "input_size", "sigma", "channels", "depth", "depth_norm")
 
 
 @dataclass
@@ -22,6 +22,7 @@ class Config:
     data_dir: str = "data/"
     depth: bool = True
     channels: str = "dec"
+    depth_norm: str = "max"
     crop: str = str(DEFAULT_CROP)
     input_size: int = CANVAS
     sigma: float = 7.0
@@ -91,6 +92,8 @@ HELP = {
     "depth": "True: read depth (imageN.tif); False: read the RGB image (imageN.png)",
     "channels": "input channels from depth: dec (depth/edges/contours), depth (3 copies), "
                 "conv (learned 1x1 convolution from 1 to 3)",
+    "depth_norm": "depth to [0, 1]: max (divide by the maximum, the report's) or height (height above the "
+                  "fitted table plane, 0..8 cm)",
     "crop": "crop box of full 480x640 frames, top,left,height,width; 'none' keeps images as they are",
     "input_size": "side of the square network input; the 495 canvas is scaled to it",
     "sigma": "std of the target gaussians, in cropped-frame pixels",
@@ -134,6 +137,7 @@ HELP = {
 
 CHOICES = {
     "channels": ("dec", "depth", "conv"),
+    "depth_norm": ("max", "height"),
     "stack_loss": ("all", "last"),
     "device": ("auto", "cpu", "cuda"),
     "precision": ("auto", "fp32", "bf16", "fp16"),

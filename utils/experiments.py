@@ -31,8 +31,11 @@ GRID = (
 
 SCHEDULES = {
     # a CPU budget: input 256 (the 495 canvas scaled by 0.52), half-width model, bf16 where the CPU has it
-    "cpu": {"input_size": 256, "features": 128, "batch_size": 4, "num_epochs": 20, "lr": 5e-4, "lr_step": 15,
-            "precision": "auto", "workers": 1},
+    # and two departures found to matter on the synthetic data: depth as height above the fitted table
+    # plane (a towel is a fraction of a percent of the depth at 1.6 m; divided by the maximum it barely
+    # shows, and a run so normalised had not left the all-zero heatmap after 4 epochs) and sigma 10
+    "cpu": {"input_size": 256, "features": 128, "batch_size": 4, "num_epochs": 30, "lr": 1e-3, "lr_step": 22,
+            "sigma": 10.0, "depth_norm": "height", "precision": "auto", "workers": 0},
     # the report's schedule (section 4): a GPU job
     "report": {"input_size": 495, "features": 256, "batch_size": 1, "num_epochs": 200, "lr": 5e-4, "lr_step": 30,
                "precision": "auto", "workers": 4},

@@ -44,13 +44,15 @@ class InputSpec:
     input_size: int
     channels: str = "dec"
     depth: bool = True
+    depth_norm: str = "max"
 
     @classmethod
     def from_data_config(cls, data_config: dict) -> InputSpec:
         crop = data_config.get("crop")
         return cls(crop=crop if isinstance(crop, CropBox) or crop is None else CropBox.parse(str(crop)),
                    input_size=int(data_config["input_size"]), channels=str(data_config.get("channels", "dec")),
-                   depth=bool(data_config.get("depth", True)))
+                   depth=bool(data_config.get("depth", True)),
+                   depth_norm=str(data_config.get("depth_norm", "max")))
 
     @property
     def in_channels(self) -> int:
@@ -156,7 +158,7 @@ def prepare(depth_m: np.ndarray, rgb: np.ndarray | None, spec: InputSpec) -> Pre
     none = np.zeros((0, 2))
     if spec.depth:
         # a frame with no valid reading gives an all-zero input instead of a division by zero
-        depth01 = normalise_depth(depth) if depth.max() > 0 else np.zeros_like(depth)
+        depth01 = normalise_depth(depth, spec.depth_norm) if depth.max() > 0 else np.zeros_like(depth)
         chans = make_channels(depth01, spec.channels)
     else:
         if rgb_c is None:

@@ -21,7 +21,8 @@ def data_config(cfg: Config, train: bool) -> DataConfig:
     except ValueError as e:
         raise DatasetError(str(e)) from e
     return DataConfig(crop=crop, input_size=cfg.input_size, sigma=cfg.sigma, channels=cfg.channels,
-                      depth=cfg.depth, augment=train and cfg.augment, rotate=cfg.rotate, seed=cfg.seed)
+                      depth=cfg.depth, augment=train and cfg.augment, rotate=cfg.rotate, seed=cfg.seed,
+                      depth_norm=cfg.depth_norm)
 
 
 def split_dir(cfg: Config, split: str) -> Path:
