@@ -55,7 +55,16 @@ def test_checkpoint_contents(tmp_path):
     assert (tmp_path / "ck" / "best_ckpt" / "model.pth").is_file()
 
 
-def test_tiny_model_learns_its_training_samples(tmp_path):
+@pytest.fixture
+def one_thread():
+    """One intra-op thread: the float summation order, and so a training run, is the same on any core count."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_tiny_model_learns_its_training_samples(tmp_path, one_thread):
     """A 32-feature hourglass at 128 px reaches 100% 1-precision on its 4 samples (eval mode), and its
     metrics in bf16 equal fp32's within 1 percentage point."""
     data = write_dataset(tmp_path / "data", 4, 1, seed=1)
