@@ -1,0 +1,22 @@
+"""Assemble README.md from the section files in docs/ (run from anywhere: python docs/build_readme.py)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+PARTS = ("synthetic.md", "results.md", "capture.md", "public-data.md", "realtime.md", "speed.md", "reliability.md")
+
+head = (DOCS / "readme_head.md").read_text()
+flags = subprocess.run([sys.executable, "-m", "utils.config"], cwd=ROOT, capture_output=True, text=True,
+                       check=True).stdout
+head = head.replace("FLAGS_TABLE", flags.strip())
+for key in ("QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE"):
+    p = DOCS / f"{key}.txt"
+    if p.exists():
+        head = head.replace(key, p.read_text().rstrip("\n"))
+parts = [head] + [(DOCS / n).read_text().strip() + "\n" for n in PARTS if (DOCS / n).exists()]
+parts.append((DOCS / "readme_tail.md").read_text())
+(ROOT / "README.md").write_text("\n".join(parts))
+print(f"README.md: {len(chr(10).join(parts).splitlines())} lines")
