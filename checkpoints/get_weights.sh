@@ -56,16 +56,9 @@ fi
 mkdir -p "$(dirname "$out")"
 tmp="$(mktemp "$(dirname "$out")/.download.XXXXXX")"
 trap 'rm -f "$tmp"' EXIT
-echo "downloading $url"
-if ! curl -fL --retry 3 -o "$tmp" "$url"; then
-  echo "error: download failed: $url" >&2
-  exit 1
-fi
-got="$(sha256sum "$tmp" | cut -d' ' -f1)"
-if [[ "${got,,}" != "${sha,,}" ]]; then
-  echo "error: checksum mismatch for $url: expected $sha, got $got; nothing written" >&2
-  exit 1
-fi
+# shellcheck source=../utils/fetch_verified.sh
+source "$here/../utils/fetch_verified.sh"
+fetch_verified "$url" "$sha" "$tmp" || exit 1
 mv "$tmp" "$out"
 trap - EXIT
-echo "saved $out (SHA-256 $got)"
+echo "saved $out (SHA-256 $FETCHED_SHA256)"

@@ -58,16 +58,9 @@ mkdir -p "$out"
 tmp="$(mktemp -d "$out/.download.XXXXXX")"
 trap 'rm -rf "$tmp"' EXIT
 archive="$tmp/archive"
-echo "downloading $url"
-if ! curl -fL --retry 3 -o "$archive" "$url"; then
-  echo "error: download failed: $url" >&2
-  exit 1
-fi
-got="$(sha256sum "$archive" | cut -d' ' -f1)"
-if [[ "${got,,}" != "${sha,,}" ]]; then
-  echo "error: checksum mismatch for $url: expected $sha, got $got; nothing written" >&2
-  exit 1
-fi
+# shellcheck source=../utils/fetch_verified.sh
+source "$root/utils/fetch_verified.sh"
+fetch_verified "$url" "$sha" "$archive" || exit 1
 mkdir "$tmp/x"
 case "$url" in
   *.zip) python -c 'import sys, zipfile; zipfile.ZipFile(sys.argv[1]).extractall(sys.argv[2])' "$archive" "$tmp/x" ;;
