@@ -38,6 +38,7 @@ from data.format import (
     DatasetError,
     atomic_write_bytes,
     depth_to_metres,
+    read_json_object,
     read_raw_array,
     read_rgb,
     write_depth_tif,
@@ -56,12 +57,7 @@ def _sidecar_names(side) -> list[str]:
 
 # --- reading ------------------------------------------------------------------------------------
 def _load_json(path: Path) -> dict:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DatasetError(f"{path}: cannot read it as JSON ({e})") from e
-    if not isinstance(data, dict):
-        raise DatasetError(f"{path}: expected a COCO object, got {type(data).__name__}")
+    data = read_json_object(path, "a COCO object")
     for key in ("images", "annotations", "categories"):
         if not isinstance(data.get(key), list):
             raise DatasetError(f"{path}: no {key!r} list; not a COCO keypoint file")

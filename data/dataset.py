@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import sys
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -225,6 +224,3 @@ def collate(batch: list[dict]) -> dict:
         "index": torch.tensor([b["index"] for b in batch]),
     }
 
-
-def warn(msg: str) -> None:
-    warnings.warn(msg, stacklevel=2)

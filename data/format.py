@@ -146,6 +146,19 @@ def _is_number(s: str) -> bool:
     return True
 
 
+def read_json_object(path: str | os.PathLike, what: str) -> dict:
+    """A JSON file holding one object; ``what`` names the expected content in the error."""
+    import json
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DatasetError(f"{path}: cannot read it as JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: expected {what}, got {type(data).__name__}")
+    return data
+
+
 def read_corners_csv(path: str | os.PathLike, shape: Sequence[int] | None = CROP_SHAPE) -> tuple[list[str], np.ndarray]:
     """Read a label CSV file (see :func:`parse_corners_csv`)."""
     try:

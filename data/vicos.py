@@ -9,14 +9,13 @@ Masks are not used.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from data.convert import Sample, positional_names
-from data.format import DatasetError, natural_key, read_raw_array, read_rgb
+from data.format import DatasetError, natural_key, read_json_object, read_raw_array, read_rgb
 
 KINDS = ("rgb", "depth", "mask")
 RGB_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -43,13 +42,7 @@ def load_annotations(root: Path) -> dict:
     path = root / "annotations.json"
     if not path.is_file():
         raise DatasetError(f"{path}: not found (the ViCoS layout keeps annotations.json next to the bg=*/ folders)")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DatasetError(f"{path}: cannot read it as JSON ({e})") from e
-    if not isinstance(data, dict):
-        raise DatasetError(f"{path}: expected an object mapping image paths to annotations, got {type(data).__name__}")
-    return data
+    return read_json_object(path, "an object mapping image paths to annotations")
 
 
 def parse_points(where: str, entry) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from models.hourglass import StackedHourglass, build_model, fold_batchnorm
-from utils.engine import heatmap_loss
+from utils.engine import heatmap_loss, optimizer_step
 from utils.runtime import cpu_has_fast_bf16
 
 FULL_MODEL = {"channels": "dec", "depth": True, "stacks": 2, "blocks": 1, "features": 256, "joints": 1}
@@ -212,14 +212,7 @@ def train_step_fn(size: int, batch: int, precision: str, device: torch.device) -
         with autocast(precision, device):
             out = model(x)
         loss = heatmap_loss(out, target)
-        opt.zero_grad(set_to_none=True)
-        if scaler is not None:
-            scaler.scale(loss).backward()
-            scaler.step(opt)
-            scaler.update()
-        else:
-            loss.backward()
-            opt.step()
+        optimizer_step(loss, opt, scaler)
         return loss.item()
     return step
 

@@ -50,6 +50,18 @@ def score_batch(heatmaps: torch.Tensor, batch: dict, ev: EvalSettings) -> list[I
     return [score_image(pk, c.numpy(), ev.match_px) for (pk, _), c in zip(peaks, batch["corners"])]
 
 
+def optimizer_step(loss: torch.Tensor, optimizer: torch.optim.Optimizer, scaler=None) -> None:
+    """Backward and step, through the gradient scaler when fp16 needs one."""
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        loss.backward()
+        optimizer.step()
+
+
 def _to_device(batch: dict, device: torch.device, mem_format: torch.memory_format):
     x = batch["image"].to(device, non_blocking=True).contiguous(memory_format=mem_format)
     return x, batch["target"].to(device, non_blocking=True)
@@ -74,14 +86,7 @@ def train_one_epoch(model: torch.nn.Module, loader, optimizer: torch.optim.Optim
         if not torch.isfinite(loss):
             raise FloatingPointError(f"training loss became {loss.item()} at epoch {epoch}; "
                                      "lower --lr or use --precision fp32")
-        optimizer.zero_grad(set_to_none=True)
-        if scaler is not None:
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-        else:
-            loss.backward()
-            optimizer.step()
+        optimizer_step(loss, optimizer, scaler)
         n = x.shape[0]
         total += loss.item() * n
         count += n
