@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 from tests.tiny_data import write_dataset
 from utils.experiments import GRID, main
@@ -22,3 +23,17 @@ def test_quick_grid_writes_table_histories_and_plots(tmp_path, capsys):
         assert (out / "runs" / name / "checkpoints" / "best_ckpt" / "model.pth").is_file()
     assert "54.830 | 97.727 | 79.804 | 41.202 | 14.815" in table
     assert (out / "loss.png").stat().st_size > 1000 and (out / "metrics.png").stat().st_size > 1000
+
+
+def test_only_rerun_keeps_the_other_runs_rows(tmp_path):
+    data = write_dataset(tmp_path / "data", 4, 2, seed=22)
+    out = tmp_path / "results"
+    assert main(["--quick", "--data_dir", str(data), "--out", str(out), "--only", "dec,depth"]) == 0
+    first = json.loads((out / "results.json").read_text())
+    assert main(["--quick", "--data_dir", str(data), "--out", str(out), "--only", "conv"]) == 0
+    rows = json.loads((out / "results.json").read_text())
+    assert [r["run"] for r in rows] == ["dec", "depth", "conv"]
+    assert rows[:2] == first  # untouched by the partial rerun
+    table = (out / "results.md").read_text()
+    assert "| dec |" in table and "| depth |" in table and "| conv |" in table
+    assert 0 <= rows[2]["best_recall"] <= 100 and rows[2]["epochs"] == 2

@@ -74,13 +74,26 @@ def run_grid(data_dir: str, out: Path, schedule: str, seed: int = 0, pretrained:
         wall = time.time() - t0
         history = result["history"]
         write_history(run_dir / "history.csv", history)
-        best = max(history, key=lambda h: _score(h))
-        rows.append({"run": name, "figure": figure, "channels": cfg.channels, "stack_loss": cfg.stack_loss,
-                     "pretrained": bool(cfg.pretrained), "epochs": len(history), "best_epoch": best["epoch"],
-                     "wall_s": wall, "precision": precision, "input_size": cfg.input_size,
-                     "features": cfg.features, **{m: best[f"val_{m}"] for m in METRICS},
-                     "checkpoint": str(run_dir / "checkpoints" / "best_ckpt" / "model.pth")})
+        rows.append(result_row(name, figure, history, wall, precision, cfg.input_size, cfg.features))
     return rows
+
+
+def result_row(name: str, figure: str, history: list[dict], wall_s: float, precision: str,
+               input_size: int, features: int) -> dict:
+    """One table row: the best epoch's and the last epoch's validation metrics."""
+    best = max(history, key=_score)
+    last = history[-1]
+    return {"run": name, "figure": figure, "epochs": len(history), "best_epoch": int(best["epoch"]),
+            "wall_min": wall_s / 60, "precision": precision, "input_size": input_size, "features": features,
+            **{f"best_{m}": best[f"val_{m}"] for m in METRICS}, **{f"last_{m}": last[f"val_{m}"] for m in METRICS}}
+
+
+def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
+    """Rows of a partial rerun (``--only``) replace their namesakes; the other runs keep their rows, in grid order."""
+    by_name = {r["run"]: r for r in old}
+    by_name.update({r["run"]: r for r in new})
+    order = [g[0] for g in GRID]
+    return sorted(by_name.values(), key=lambda r: order.index(r["run"]) if r["run"] in order else len(order))
 
 
 def _score(h: dict) -> float:
@@ -100,14 +113,16 @@ def write_history(path: Path, history: list[dict]) -> None:
 def markdown_table(rows: list[dict], schedule: str) -> str:
     """Validation metrics of each run's best epoch, beside the report's real-data figures."""
     lines = ["| run | report figure | recall (%) | 1-prec. (%) | 2-prec. (%) | 3-prec. (%) | 4-prec. (%) "
-             "| best epoch / epochs | wall time | precision | input / features |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| best epoch / epochs | last epoch: recall, 1-4-prec. | wall time | precision | input / features |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        vals = " | ".join(_pct(r[m]) for m in METRICS)
-        lines.append(f"| {r['run']} | {r['figure']} | {vals} | {r['best_epoch'] + 1} / {r['epochs']} "
-                     f"| {r['wall_s'] / 60:.1f} min | {r['precision']} | {r['input_size']} / {r['features']} |")
+        vals = " | ".join(_pct(r[f"best_{m}"]) for m in METRICS)
+        last = ", ".join(_pct(r[f"last_{m}"]) for m in METRICS)
+        lines.append(f"| {r['run']} | {r['figure']} | {vals} | {r['best_epoch'] + 1} / {r['epochs']} | {last} "
+                     f"| {r['wall_min']:.1f} min | {r.get('precision', '-')} "
+                     f"| {r.get('input_size', '-')} / {r.get('features', '-')} |")
     lines.append("| report (real data, MPII-pretrained DEC) | README | 54.830 | 97.727 | 79.804 | 41.202 | 14.815 "
-                 "| - / 200 | 170 min (GPU) | fp32 | 495 / 256 |")
+                 "| - / 200 | - | 170 min (GPU) | fp32 | 495 / 256 |")
     lines.append("")
     lines.append(f"Schedule `{schedule}`: {json.dumps(SCHEDULES[schedule])}; RMSprop, lr divided by 10 every "
                  f"`lr_step` epochs; best epoch chosen by validation recall + 1-precision.")
@@ -171,7 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = run_grid(args.data_dir, out, schedule, args.seed, args.pretrained,
                     [s for s in args.only.split(",") if s] or None, show_progress=not args.quick)
-    (out / "results.json").write_text(json.dumps(rows, indent=1))
+    results_json = out / "results.json"
+    if args.only and results_json.is_file():
+        rows = merge_rows(json.loads(results_json.read_text()), rows)
+    results_json.write_text(json.dumps(rows, indent=1))
     table = markdown_table(rows, schedule)
     (out / "results.md").write_text(table)
     plots = plot(out, [r["run"] for r in rows])
