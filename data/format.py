@@ -197,21 +197,27 @@ def _fmt(v: float) -> str:
     return str(int(v)) if v == int(v) else f"{v:.2f}".rstrip("0")
 
 
-def write_corners_csv(path: str | os.PathLike, points: np.ndarray, names: Iterable[str] | None = None) -> None:
+def write_corners_csv(path: str | os.PathLike, points: np.ndarray, names: Iterable[str] | None = None,
+                      durable: bool = True) -> None:
     """Write a label CSV atomically."""
-    atomic_write_bytes(path, format_corners_csv(points, names).encode())
+    atomic_write_bytes(path, format_corners_csv(points, names).encode(), durable)
 
 
 # --- images -------------------------------------------------------------------
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write to a temporary file in the same folder, fsync, then rename over ``path``."""
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:
+    """Write to a temporary file in the same folder, fsync, then rename over ``path``.
+
+    ``durable=False`` skips the fsync: still atomic against a killed process, for bulk writers
+    (the synthetic generator) that sync once at the end instead of once per file.
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException as e:  # disk full, folder removed, Ctrl-C: leave no partial temp file behind
         with contextlib.suppress(OSError):
@@ -391,7 +397,7 @@ def read_rgb(path: str | os.PathLike, crop: CropBox | None = DEFAULT_CROP) -> np
     return np.ascontiguousarray(crop_frame(arr[:, :, :3], crop, path))
 
 
-def write_depth_tif(path: str | os.PathLike, depth_m: np.ndarray, fmt: str = "uint16") -> None:
+def write_depth_tif(path: str | os.PathLike, depth_m: np.ndarray, fmt: str = "uint16", durable: bool = True) -> None:
     """Write depth in metres as uint16 mm (0 = none) or float32 m (NaN = none) TIFF, atomically."""
     import tifffile
 
@@ -405,7 +411,7 @@ def write_depth_tif(path: str | os.PathLike, depth_m: np.ndarray, fmt: str = "ui
         raise ValueError(f"unknown depth format {fmt!r}")
     buf = io.BytesIO()
     tifffile.imwrite(buf, arr)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue(), durable)
 
 
 def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray, *, compress_level: int = 6) -> None:

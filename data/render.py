@@ -226,15 +226,27 @@ def tape_footprint(cloth: Cloth, cam: Camera, k: int) -> int:
 
 def shade_rgb(rend: Render, towel_rgb: np.ndarray, table_rgb: np.ndarray, light: np.ndarray,
               ambient: float, rng: np.random.Generator, noise: float) -> np.ndarray:
-    """Lambertian RGB image (uint8) with the corner tapes; two-sided lighting for the cloth."""
+    """Lambertian RGB image (uint8) with the corner tapes; two-sided lighting for the cloth.
+
+    The pixel noise is triangular (the sum of two uniform bytes) with standard deviation
+    ``noise``: a third of the cost of Gaussian draws, and the network never sees the RGB image.
+    """
     tape_rgb = np.array([[205, 25, 25], [30, 160, 50], [225, 200, 25], [30, 55, 200]], np.float32)
     palette = np.concatenate([tape_rgb, towel_rgb[None].astype(np.float32), table_rgb[None].astype(np.float32)])
     # palette index: tapes 0..3, towel 4, table 5
-    idx = np.where(rend.tape >= 0, rend.tape, np.where(rend.cloth, 4, 5))
+    idx = np.where(rend.cloth, 4, 5).astype(np.uint8)
+    on_tape = rend.tape >= 0
+    idx[on_tape] = rend.tape[on_tape]
     shade = np.full(idx.shape, ambient + (1 - ambient) * abs(float(light[2])), np.float32)
     shade.ravel()[rend.pix] = ambient + (1 - ambient) * np.abs(rend.normal @ light)
     # tapes are glossy and bright; keep their value high so a fixed HSV threshold finds them
-    shade = np.where(idx < 4, 0.75 + 0.25 * shade, shade)
-    img = palette[idx] * shade[..., None]
-    img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    shade[on_tape] = 0.75 + 0.25 * shade[on_tape]
+    img = np.take(palette, idx, axis=0)
+    img *= shade[..., None]
+    u = np.frombuffer(rng.bytes(2 * img.size), np.uint8).reshape(2, *img.shape)
+    step = np.float32(noise * math.sqrt(6.0) / 256.0)  # the sum of two bytes has sd 256 / sqrt(6)
+    img += (u[0].astype(np.int16) + u[1]) * step
+    img -= 255 * step
+    np.rint(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)

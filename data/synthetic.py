@@ -32,7 +32,7 @@ from data.format import (
 from data.render import Camera, render, shade_rgb, tape_footprint
 from data.sensor import SensorParams, apply_sensor
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"  # 1.1: triangular RGB noise (depth and labels as in 1.0)
 STATE_DIR = ".synthetic"  # run parameters, per-sample records and partial files, for --resume
 
 
@@ -208,9 +208,10 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
     meta["split"] = split
     part = out / STATE_DIR / "partial"
     name = f"image{index}"
-    write_depth_tif(part / f"{name}.tif", arrays["depth"], params.depth_format)
+    # no fsync per file (a third of the writing time); generate() syncs once before meta.json
+    write_depth_tif(part / f"{name}.tif", arrays["depth"], params.depth_format, durable=False)
     _write_png_fast(part / f"{name}.png", arrays["rgb"])
-    write_corners_csv(part / f"{name}.csv", arrays["labels"])
+    write_corners_csv(part / f"{name}.csv", arrays["labels"], durable=False)
     dest = out / f"{split}_dataset"
     for ext in (".tif", ".png", ".csv"):
         os.replace(part / f"{name}{ext}", dest / f"{name}{ext}")
@@ -223,13 +224,16 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
 
 
 def _write_png_fast(path: Path, rgb: np.ndarray) -> None:
-    """RGB PNG at zlib level 1 through OpenCV: about 4x faster than the default writer, same decoded pixels."""
+    """RGB PNG through OpenCV, zlib level 1, "up" filter, Huffman-only: measured here 7.5 ms and 498 KB
+    for a 480x640 frame against 22 ms and 550 KB at level 1 with the default filter and strategy."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
+                            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    atomic_write_bytes(path, buf.tobytes())
+    atomic_write_bytes(path, buf.tobytes(), durable=False)
 
 
 def _worker(job: tuple[str, str, int, dict]) -> int:
@@ -305,6 +309,7 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
                 bar.update(1)
     bar.close()
     elapsed = time.perf_counter() - t0
+    os.sync()  # the samples were written without a per-file fsync
     samples = [json.loads((state / "samples" / f"image{i}.json").read_text()) for i in range(params.num)]
     meta = {"generator": "data.synthetic", "version": GENERATOR_VERSION, "seed": params.seed,
             "params": pdict, "sensor": SensorParams().to_dict(), "frame_shape": list(FRAME_SHAPE),
