@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="torch backend: bf16 autocast + channels_last on CPUs with native bf16; fp16/bf16 on CUDA")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="torch backend device (auto: CUDA when present)")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch backend: torch.compile the folded model (first frame slow, then about 2x faster)")
     ap.add_argument("--max_frames", type=int, default=0, help="stop after N frames (0 = whole source)")
     ap.add_argument("--depth_topic", default=None, help="bag/ROS depth topic (default hw_ then sw_registered)")
     ap.add_argument("--rgb_topic", default=None, help="bag/ROS RGB topic (default /camera/rgb/image_rect_color)")
@@ -187,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
     kw = {"threshold": args.threshold, "max_corners": args.max_corners, "min_distance": args.min_distance,
           "window": args.window}
     det = CornerDetector.from_checkpoint(args.ckpt, backend=args.backend, onnx_path=args.onnx,
-                                         precision=args.precision, device=args.device, **kw)
+                                         precision=args.precision, device=args.device,
+                                         compile=args.compile, **kw)
     det_b = None
     if args.compare:
         # the comparison model runs on torch (an ONNX file of its own would need a second --onnx)

@@ -369,6 +369,25 @@ def test_bf16_precision_runs_close_to_fp32(ckpt):
     assert float((a - b).abs().max()) < 0.05 * float(a.abs().max()) + 1e-3
 
 
+def test_compiled_network_matches_eager_heatmaps_and_corners(ckpt, tmp_path, monkeypatch):
+    """torch.compile of the folded model (fp32): same heatmaps within 1e-4, same corners."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))  # no cache from other runs
+    depth = np.full(FRAME_SHAPE, 1.0, np.float32)
+    depth[200:300, 250:400] = 0.95
+    kw = {"threshold": 1e-3, "min_distance": 19.0}
+    eager = CornerDetector.from_checkpoint(ckpt, precision="fp32", **kw)
+    comp = CornerDetector.from_checkpoint(ckpt, precision="fp32", compile=True, **kw)
+    for d in (depth, depth[::-1].copy()):
+        a, b = eager.detect(d), comp.detect(d)
+        assert b.heat.dtype == torch.float32
+        assert float((a.heat - b.heat).abs().max()) < 1e-4
+        ca, cb = [c.crop_rc for c in a.corners], [c.crop_rc for c in b.corners]
+        assert len(ca) == len(cb) > 0
+        assert np.abs(np.array(ca) - np.array(cb)).max() <= 1
+    with pytest.raises(ValueError, match="--compile applies to --backend torch"):
+        CornerDetector.from_checkpoint(ckpt, backend="onnx", onnx_path=tmp_path / "x.onnx", compile=True)
+
+
 def test_latency_log_summary_line():
     log = LatencyLog()
     for k in range(4):

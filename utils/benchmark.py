@@ -95,6 +95,17 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
                 return m(x)
         return run
     cl = torch.channels_last
+    if mode == "compiled":
+        from utils.runtime import compiled_inference
+
+        net = compiled_inference(m, "bf16" if device.type == "cpu" else "fp16", device)
+
+        def run_c():
+            return net(x)
+        t0 = time.perf_counter()
+        run_c()  # compiles
+        run_c.compile_s = time.perf_counter() - t0
+        return run_c
     if mode == "fast":
         dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
         if isinstance(m, StackedHourglass):
@@ -161,11 +172,13 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
             modes = ["fp32", "bf16", "fast"]
         else:
             modes = ["fp32", "fp16", "bf16", "fast"] if torch.cuda.is_bf16_supported() else ["fp32", "fp16", "fast"]
+        if args.compile:
+            modes.append("compiled")
         fns, info = {}, {}
         for mode in modes:
             fns[f"ours {mode}"] = forward_fn(ours, size, mode, device)
             info[f"ours {mode}"] = ("ours", mode, size, flops)
-            if peer is not None and mode != "fast":
+            if peer is not None and mode != "fast":  # the peer has no BatchNorm folding of its own
                 fns[f"peer {mode}"] = forward_fn(peer, psize, mode, device)
                 info[f"peer {mode}"] = ("peer", mode, psize, pflops)
         if device.type == "cpu" and not args.no_onnx:
@@ -180,13 +193,16 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
             m, p = _stats(t)
             med[k] = m
             note = "peer input padded to a multiple of 64" if who == "peer" and s != size else ""
-            prec = {"fast": "bf16 folded" if device.type == "cpu" else "fp16 folded"}.get(mode, mode)
+            half = "bf16" if device.type == "cpu" else "fp16"
+            if mode == "compiled":
+                note = "; ".join(x for x in (note, f"compiled in {fns[k].compile_s:.0f} s") if x)
+            prec = {"fast": f"{half} folded", "compiled": f"{half} compiled"}.get(mode, mode)
             gf = fl / (m / 1e3) / 1e9 if fl else None
             rows.append(Row("inference", f"{who} {prec}", s, 1, prec, m, p, len(t), gf, "GFLOP/s", note,
                             {"gflop": fl / 1e9 if fl else None}))
         for mode in modes:
             base = "peer fp16" if mode == "fast" and device.type == "cuda" else (
-                "peer bf16" if mode == "fast" else f"peer {mode}")
+                "peer bf16" if mode == "fast" else f"peer {mode}")  # compiled: against the compiled peer
             if base in med and f"ours {mode}" in med:
                 r = med[f"ours {mode}"] / med[base]
                 rows.append(Row("inference", f"ours/peer {mode}", size, 1, mode, math_nan(), math_nan(), 0, r,
@@ -380,11 +396,13 @@ def check_targets(rows: list[Row]) -> list[dict]:
         return None
 
     out = []
-    auto = get("inference", "ours bf16 folded", 495) if cpu_has_fast_bf16() else get("inference", "ours fp32", 495)
-    if auto:
-        out.append({"target": "inference 495, --precision auto <= 100 ms", "measured": auto.median_ms,
-                    "met": auto.median_ms <= 100})
-    for mode in ("fp32", "bf16", "fast"):
+    fast = cpu_has_fast_bf16()
+    for label, case in (("eager", "ours bf16 folded" if fast else "ours fp32"), ("--compile", "ours bf16 compiled")):
+        auto = get("inference", case, 495)
+        if auto:
+            out.append({"target": f"inference 495, --precision auto ({label}) <= 100 ms", "measured": auto.median_ms,
+                        "met": auto.median_ms <= 100})
+    for mode in ("fp32", "bf16", "fast", "compiled"):
         # the peer needs a multiple of 64: 512 (full run) and 256 are the same input for both
         r = get("inference", f"ours/peer {mode}", 512) or get("inference", f"ours/peer {mode}", 256)
         if r:
@@ -431,9 +449,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     p.add_argument("--data_dir", default="", help="dataset for the loader figures (default: generated)")
     p.add_argument("--no_onnx", action="store_true", help="skip ONNX Runtime")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help="add torch.compile rows, ours and the peer (default: on, off with --quick)")
     p.add_argument("--_memprobe", default="", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     a.warmup = 2
+    if a.compile is None:
+        a.compile = not a.quick
     if a.quick:
         a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 256], [256], 10, 10
         a.mem_precisions, a.mem_steps, a.loader_samples = ["bf16"], 2, 44

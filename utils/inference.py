@@ -176,10 +176,17 @@ def prepare(depth_m: np.ndarray, rgb: np.ndarray | None, spec: InputSpec) -> Pre
 
 
 # --- networks ------------------------------------------------------------------------
-def torch_network(model: torch.nn.Module, precision: str, device: torch.device) -> Network:
-    """Callable running the last stack of ``model`` under inference mode and autocast."""
-    from utils.runtime import autocast, memory_format
+def torch_network(model: torch.nn.Module, precision: str, device: torch.device, compile: bool = False) -> Network:
+    """Callable running the last stack of ``model`` under inference mode and autocast.
 
+    ``compile``: the folded model through ``torch.compile`` (``utils.runtime.compiled_inference``);
+    the first frame then takes tens of seconds.
+    """
+    from utils.runtime import autocast, compiled_inference, memory_format
+
+    if compile:
+        fast = compiled_inference(model, precision, device)
+        return lambda x: fast(x)[-1].float()
     mem = memory_format(precision, device)
     model = model.eval().to(device).to(memory_format=mem)
 
@@ -263,15 +270,21 @@ class CornerDetector:
 
     @classmethod
     def from_checkpoint(cls, ckpt: str | Path, *, backend: str = "torch", onnx_path: str | Path | None = None,
-                        precision: str = "fp32", device: str = "cpu", **kw) -> CornerDetector:
-        """Detector from a checkpoint (torch) or a checkpoint plus its ONNX export (onnx)."""
+                        precision: str = "fp32", device: str = "cpu", compile: bool = False,
+                        **kw) -> CornerDetector:
+        """Detector from a checkpoint (torch) or a checkpoint plus its ONNX export (onnx).
+
+        ``compile`` (torch backend): ``torch.compile`` the folded model; a slow first frame, faster after.
+        """
         from utils.runtime import pick_device
 
         dev = pick_device(device)
         model, spec = load_checkpoint_model(ckpt)
         if backend == "torch":
-            net = torch_network(model, choose_precision(precision, dev), dev)
+            net = torch_network(model, choose_precision(precision, dev), dev, compile=compile)
         elif backend == "onnx":
+            if compile:
+                raise ValueError("--compile applies to --backend torch")
             if onnx_path is None:
                 raise ValueError("--backend onnx needs --onnx MODEL.onnx (python -m utils.export makes one)")
             if precision not in ("auto", "fp32"):
@@ -374,9 +387,11 @@ def bench(ckpt: str | None, frames: int, precisions: Sequence[str], backends: Se
         depth = synthetic_frame()
         rows = []
         for backend in backends:
-            for precision in (precisions if backend == "torch" else ["fp32"]):
-                det = CornerDetector.from_checkpoint(ckpt, backend=backend, onnx_path=onnx_path,
-                                                     precision=precision)
+            for precision in (precisions if backend in ("torch", "compiled") else ["fp32"]):
+                # "compiled": the torch backend with torch.compile (its compilation is in the warm-up)
+                det = CornerDetector.from_checkpoint(ckpt, backend="torch" if backend == "compiled" else backend,
+                                                     onnx_path=onnx_path, precision=precision,
+                                                     compile=backend == "compiled")
                 for _ in range(warmup):
                     det.detect(depth)
                 log = LatencyLog()
@@ -422,7 +437,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ckpt", default=None, help="checkpoint (default: random weights of the report's size)")
     ap.add_argument("--frames", type=int, default=10, help="timed frames per configuration")
     ap.add_argument("--precisions", default="fp32,bf16", help="torch precisions, comma separated")
-    ap.add_argument("--backends", default="torch,onnx", help="backends, comma separated")
+    ap.add_argument("--backends", default="torch,onnx",
+                    help="backends, comma separated: torch, onnx, compiled (torch + torch.compile)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     ap.add_argument("--features", type=int, default=256, help="without --ckpt: model width")
     ap.add_argument("--input_size", type=int, default=495, help="without --ckpt: network input side")

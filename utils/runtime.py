@@ -54,3 +54,38 @@ def memory_format(precision: str, device: torch.device) -> torch.memory_format:
 
 def needs_grad_scaler(precision: str, device: torch.device) -> bool:
     return precision == "fp16" and device.type == "cuda"
+
+
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def compiled_inference(model: torch.nn.Module, precision: str, device: torch.device):
+    """Inference callable: BatchNorm folded, weights in ``precision``, channels_last, then ``torch.compile``.
+
+    Inductor's ``freezing`` turns the weights into constants, so it prepacks them for oneDNN and
+    fuses convolution + bias + ReLU / addition: measured here at input 256, one thread, a 2x shorter
+    bf16 forward than the eager folded model. The first call compiles (tens of seconds on this CPU;
+    inductor caches the result on disk). Input: (B, C, S, S) float32; output: the model's list of heatmaps.
+    """
+    import torch._inductor.config as inductor_config
+
+    from models.hourglass import StackedHourglass, fast_inference_model, fold_batchnorm
+
+    dtype = DTYPES[precision]
+    if not isinstance(model, StackedHourglass):  # another network (the benchmark's peer): cast only
+        import copy
+
+        m = copy.deepcopy(model).to(dtype).to(memory_format=torch.channels_last)
+    elif dtype == torch.float32:
+        m = fold_batchnorm(model).to(memory_format=torch.channels_last)
+    else:
+        m = fast_inference_model(model, dtype)
+    m = m.eval().to(device)
+    compiled = torch.compile(m, dynamic=False)
+
+    def run(x: torch.Tensor) -> list[torch.Tensor]:
+        # freezing is read when a graph compiles: patch it for this model's calls only
+        with torch.inference_mode(), inductor_config.patch(freezing=True):
+            return compiled(x.to(device, dtype, non_blocking=True).contiguous(memory_format=torch.channels_last))
+
+    return run
