@@ -16,7 +16,19 @@ for key in ("QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE"):
     p = DOCS / f"{key}.txt"
     if p.exists():
         head = head.replace(key, p.read_text().rstrip("\n"))
-parts = [head] + [(DOCS / n).read_text().strip() + "\n" for n in PARTS if (DOCS / n).exists()]
+# tables written by the tools themselves, so that the README cannot drift from them
+TABLES = {"RESULTS_TABLE": ROOT / "results" / "results.md"}
+
+
+def section(name: str) -> str:
+    text = (DOCS / name).read_text()
+    for key, path in TABLES.items():
+        if key in text:
+            text = text.replace(key, path.read_text().strip())
+    return text.strip() + "\n"
+
+
+parts = [head] + [section(n) for n in PARTS if (DOCS / n).exists()]
 parts.append((DOCS / "readme_tail.md").read_text())
 (ROOT / "README.md").write_text("\n".join(parts))
 print(f"README.md: {len(chr(10).join(parts).splitlines())} lines")

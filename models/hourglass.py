@@ -27,10 +27,13 @@ class Residual(nn.Module):
         self.skip = nn.Conv2d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.conv1(F.relu(self.bn1(x)))
-        y = self.conv2(F.relu(self.bn2(y)))
-        y = self.conv3(F.relu(self.bn3(y)))
-        return y + self.skip(x)
+        # in place where the tensor is fresh and its producer's backward does not need it
+        # (BatchNorm and convolution keep their inputs, not their outputs): one memory pass less each
+        # (bn2 and bn3 become Identity once folded, and conv1/conv2's outputs are still fresh then)
+        y = self.conv1(F.relu(self.bn1(x), inplace=True))
+        y = self.conv2(F.relu(self.bn2(y), inplace=True))
+        y = self.conv3(F.relu(self.bn3(y), inplace=True))
+        return y.add_(self.skip(x))
 
 
 def residuals(n: int, cin: int, cout: int) -> nn.Sequential:
@@ -50,7 +53,7 @@ class Hourglass(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         skip = self.up(x)
         y = self.after(self.inner(self.down(F.max_pool2d(x, 2, 2))))
-        return skip + F.interpolate(y, size=skip.shape[-2:], mode="nearest")
+        return skip.add_(F.interpolate(y, size=skip.shape[-2:], mode="nearest"))
 
 
 class Stack(nn.Module):
@@ -94,7 +97,9 @@ class StackedHourglass(nn.Module):
             nn.init.normal_(s.score.weight, std=1e-3)
             nn.init.zeros_(s.score.bias)
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, x: torch.Tensor, last_only: bool = False) -> list[torch.Tensor]:
+        """Heatmaps of every stack at the input's resolution; ``last_only`` (inference): the last stack's
+        alone, the others not upsampled (a detector reads only the last)."""
         size = x.shape[-2:]
         if self.lift is not None:
             x = self.lift(x)
@@ -103,14 +108,15 @@ class StackedHourglass(nn.Module):
         x = F.max_pool2d(x, 2, 2)
         x = self.stem_res3(self.stem_res2(x))
         outs = []
-        for s in self.stacks:
+        for i, s in enumerate(self.stacks):
             y = s.fc(s.res(s.hourglass(x)))
             # the heatmap head runs in its weights' dtype (fp32 unless cast) even under autocast:
             # a bf16 heatmap has 8 mantissa bits, enough to reorder near-equal peaks
             with torch.autocast(device_type=y.device.type, enabled=False):
                 score = s.score(y.to(s.score.weight.dtype))
-                heat = self.to_corner(score) if self.to_corner is not None else score
-                outs.append(F.interpolate(heat, size=size, mode="bilinear", align_corners=False))
+                if not last_only or i == len(self.stacks) - 1:
+                    heat = self.to_corner(score) if self.to_corner is not None else score
+                    outs.append(F.interpolate(heat, size=size, mode="bilinear", align_corners=False))
             if s.remap_features is not None:
                 x = x + s.remap_features(y) + s.remap_score(score.to(s.remap_score.weight.dtype)).to(x.dtype)
         return outs

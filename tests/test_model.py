@@ -20,6 +20,42 @@ def test_output_shapes(stacks, size):
     assert all(o.shape == (2, 1, *size) for o in out)
 
 
+@pytest.mark.parametrize("joints", [1, 16])
+def test_last_only_is_the_last_stack_exactly(joints):
+    torch.manual_seed(0)
+    m = StackedHourglass(in_channels=3, stacks=2, features=16, joints=joints).eval()
+    x = torch.rand(2, 3, 67, 93)
+    with torch.no_grad():
+        full, last = m(x), m(x, last_only=True)
+    assert len(full) == 2 and len(last) == 1
+    assert torch.equal(last[0], full[-1])
+
+
+def test_in_place_activations_keep_gradients_exact():
+    """The in-place ReLUs and additions must not change what backward computes."""
+    torch.manual_seed(0)
+    m = StackedHourglass(in_channels=3, stacks=2, features=16).train()
+    x = torch.rand(2, 3, 64, 64, requires_grad=True)
+    sum(o.square().mean() for o in m(x)).backward()
+    g = x.grad.clone()
+    # the same weights run again with the in-place ReLU and add_ swapped for out-of-place ones
+    import torch.nn.functional as F
+
+    def relu_copy(t, inplace=False):
+        return torch.relu(t)
+    orig_relu = F.relu
+    orig_add = torch.Tensor.add_
+    try:
+        F.relu = relu_copy
+        torch.Tensor.add_ = lambda self, other: self + other
+        x2 = x.detach().clone().requires_grad_(True)
+        sum(o.square().mean() for o in m(x2)).backward()
+    finally:
+        F.relu = orig_relu
+        torch.Tensor.add_ = orig_add
+    assert torch.allclose(x2.grad, g, rtol=1e-5, atol=1e-7)
+
+
 def test_conv_mode_takes_one_channel():
     m = build_model({"channels": "conv", "depth": True, "stacks": 2, "blocks": 1, "features": 16, "joints": 1})
     assert m.lift is not None and m.lift.in_channels == 1

@@ -332,7 +332,22 @@ def memory_probe(size: int, batch: int, precision: str, steps: int) -> dict:
     f = train_step_fn(size, batch, precision, torch.device("cpu"))
     for _ in range(steps):
         f()
-    return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {"peak_rss_mb": peak_rss_mb()}
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory: VmHWM, the high-water mark of its own address space.
+
+    Not ``ru_maxrss``: Linux carries that over exec from the forking parent, so a probe started by a
+    benchmark process already holding 5 GB reports 5 GB whatever it does itself.
+    """
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def bench_memory(args, rows: list[Row]) -> None:

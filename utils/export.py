@@ -28,7 +28,7 @@ class LastHeatmap(torch.nn.Module):
         self.model = model
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.model(x)[-1]
+        return self.model(x, last_only=True)[-1]
 
 
 def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: bool = True) -> float | None:

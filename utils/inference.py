@@ -182,6 +182,7 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
     ``compile``: the folded model through ``torch.compile`` (``utils.runtime.compiled_inference``);
     the first frame then takes tens of seconds.
     """
+    from models.hourglass import StackedHourglass
     from utils.runtime import autocast, compiled_inference, memory_format
 
     if compile:
@@ -189,10 +190,11 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
         return lambda x: fast(x)[-1].float()
     mem = memory_format(precision, device)
     model = model.eval().to(device).to(memory_format=mem)
+    kw = {"last_only": True} if isinstance(model, StackedHourglass) else {}
 
     def run(x: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode(), autocast(precision, device):
-            out = model(x.to(device, non_blocking=True).contiguous(memory_format=mem))[-1]
+            out = model(x.to(device, non_blocking=True).contiguous(memory_format=mem), **kw)[-1]
         return out.float()
 
     return run

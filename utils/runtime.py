@@ -65,7 +65,8 @@ def compiled_inference(model: torch.nn.Module, precision: str, device: torch.dev
     Inductor's ``freezing`` turns the weights into constants, so it prepacks them for oneDNN and
     fuses convolution + bias + ReLU / addition: measured here at input 256, one thread, a 2x shorter
     bf16 forward than the eager folded model. The first call compiles (tens of seconds on this CPU;
-    inductor caches the result on disk). Input: (B, C, S, S) float32; output: the model's list of heatmaps.
+    inductor caches the result on disk). Input: (B, C, S, S) float32; output: a list of heatmaps, for a
+    StackedHourglass the last stack's alone (``last_only``).
     """
     import torch._inductor.config as inductor_config
 
@@ -82,10 +83,11 @@ def compiled_inference(model: torch.nn.Module, precision: str, device: torch.dev
         m = fast_inference_model(model, dtype)
     m = m.eval().to(device)
     compiled = torch.compile(m, dynamic=False)
+    kw = {"last_only": True} if isinstance(model, StackedHourglass) else {}
 
     def run(x: torch.Tensor) -> list[torch.Tensor]:
         # freezing is read when a graph compiles: patch it for this model's calls only
         with torch.inference_mode(), inductor_config.patch(freezing=True):
-            return compiled(x.to(device, dtype, non_blocking=True).contiguous(memory_format=torch.channels_last))
+            return compiled(x.to(device, dtype, non_blocking=True).contiguous(memory_format=torch.channels_last), **kw)
 
     return run
