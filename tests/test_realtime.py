@@ -388,6 +388,19 @@ def test_compiled_network_matches_eager_heatmaps_and_corners(ckpt, tmp_path, mon
         CornerDetector.from_checkpoint(ckpt, backend="onnx", onnx_path=tmp_path / "x.onnx", compile=True)
 
 
+def test_compile_failure_is_a_clear_error(ckpt, tmp_path, monkeypatch, capsys):
+    def broken_compile(model, **kw):
+        def fails(*a, **k):
+            raise OSError("no working C++ compiler found")
+        return fails
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    write_depth_tif(tmp_path / "image0.tif", np.full(FRAME_SHAPE, 1.0, np.float32))
+    assert realtime.main(["--ckpt", str(ckpt), "--source", str(tmp_path), "--compile", "--display", "off"]) == 2
+    err = capsys.readouterr().err
+    assert "--compile: torch.compile failed (OSError: no working C++ compiler found)" in err
+    assert "run without --compile" in err
+
+
 def test_latency_log_summary_line():
     log = LatencyLog()
     for k in range(4):

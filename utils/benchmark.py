@@ -439,8 +439,12 @@ def check_targets(rows: list[Row]) -> list[dict]:
 
 
 def format_table(rows: list[Row], meta: dict, targets: list[dict]) -> str:
-    lines = [f"# benchmark {meta['date']}  {meta['cpu']}  torch {meta['torch']}  threads {meta['threads']}  "
-             f"device {meta['device']}  load average {meta['load_before']} -> {meta['load_after']}",
+    peak = meta.get("cpu_peak_gflops") or {}
+    peak_txt = (f"  peak (from the clock) fp32 {peak['fp32']:.0f} GFLOP/s, AMX bf16 {peak['bf16_amx']:.0f} GFLOP/s"
+                if peak.get("fp32") and peak.get("bf16_amx") else "")
+    lines = [f"benchmark {meta['date']}  {meta['cpu']}  torch {meta['torch']}  threads {meta['threads']}  "
+             f"device {meta['device']}  load average {meta['load_before']} -> {meta['load_after']}{peak_txt}",
+             "",
              "| section | case | input | batch | precision | median ms | p95 ms | n | value | note |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -460,6 +464,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer cases and repetitions (under 2 min on 2 cores)")
     p.add_argument("--json", default="", help="also write the table as JSON to this file")
+    p.add_argument("--markdown", default="", help="also write the table (markdown) to this file")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     p.add_argument("--data_dir", default="", help="dataset for the loader figures (default: generated)")
@@ -515,8 +520,11 @@ def main(argv: list[str] | None = None) -> int:
     meta["load_after"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     meta["seconds"] = round(time.time() - t0, 1)
     targets = check_targets(rows) if device.type == "cpu" else []
-    print(format_table(rows, meta, targets))
+    table = format_table(rows, meta, targets)
+    print(table)
     print(f"({meta['seconds']} s)")
+    if args.markdown:
+        Path(args.markdown).write_text(table + f"\n\n({meta['seconds']} s in all)\n")
     if args.json:
         Path(args.json).write_text(json.dumps({"meta": meta, "rows": [asdict(r) for r in rows],
                                                "targets": targets}, indent=1, default=str))
