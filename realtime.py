@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="torch backend device (auto: CUDA when present)")
     ap.add_argument("--compile", action="store_true",
-                    help="torch backend: torch.compile the folded model (first frame slow, then about 2x faster)")
+                    help="torch backend: torch.compile the folded model (first frame slow, then about 1.5x faster)")
     ap.add_argument("--max_frames", type=int, default=0, help="stop after N frames (0 = whole source)")
     ap.add_argument("--depth_topic", default=None, help="bag/ROS depth topic (default hw_ then sw_registered)")
     ap.add_argument("--rgb_topic", default=None, help="bag/ROS RGB topic (default /camera/rgb/image_rect_color)")

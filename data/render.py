@@ -229,7 +229,8 @@ def shade_rgb(rend: Render, towel_rgb: np.ndarray, table_rgb: np.ndarray, light:
     """Lambertian RGB image (uint8) with the corner tapes; two-sided lighting for the cloth.
 
     The pixel noise is triangular (the sum of two uniform bytes) with standard deviation
-    ``noise``: a third of the cost of Gaussian draws, and the network never sees the RGB image.
+    ``noise``: a third of the cost of Gaussian draws; the depth models never see the RGB image
+    (only ``--depth False`` trains on it), the HSV annotation finds every tape in it.
     """
     tape_rgb = np.array([[205, 25, 25], [30, 160, 50], [225, 200, 25], [30, 55, 200]], np.float32)
     palette = np.concatenate([tape_rgb, towel_rgb[None].astype(np.float32), table_rgb[None].astype(np.float32)])

@@ -228,9 +228,10 @@ def _write_png_fast(path: Path, rgb: np.ndarray) -> None:
     for a 480x640 frame against 22 ms and 550 KB at level 1 with the default filter and strategy."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
-                            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    opts = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # recent OpenCV (5.1 here); older ones keep the default filter
+        opts += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), opts)
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     atomic_write_bytes(path, buf.tobytes(), durable=False)
@@ -247,7 +248,9 @@ def _sample_done(out: Path, split: str, index: int) -> bool:
     name = f"image{index}"
     if not (out / STATE_DIR / "samples" / f"{name}.json").is_file():
         return False
-    return all((out / f"{split}_dataset" / f"{name}{ext}").is_file() for ext in (".tif", ".png", ".csv"))
+    # files are renamed in without an fsync each: after a power cut one may be there but empty
+    files = [out / f"{split}_dataset" / f"{name}{ext}" for ext in (".tif", ".png", ".csv")]
+    return all(f.is_file() and f.stat().st_size > 0 for f in files)
 
 
 def _existing(out: Path) -> list[Path]:
@@ -309,7 +312,7 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
                 bar.update(1)
     bar.close()
     elapsed = time.perf_counter() - t0
-    os.sync()  # the samples were written without a per-file fsync
+    os.sync()  # the samples were written without a per-file fsync (os.sync cannot report errors; rename did)
     samples = [json.loads((state / "samples" / f"image{i}.json").read_text()) for i in range(params.num)]
     meta = {"generator": "data.synthetic", "version": GENERATOR_VERSION, "seed": params.seed,
             "params": pdict, "sensor": SensorParams().to_dict(), "frame_shape": list(FRAME_SHAPE),

@@ -1,5 +1,6 @@
 """Assemble README.md from the section files in docs/ (run from anywhere: python docs/build_readme.py)."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -30,5 +31,11 @@ def section(name: str) -> str:
 
 parts = [head] + [section(n) for n in PARTS if (DOCS / n).exists()]
 parts.append((DOCS / "readme_tail.md").read_text())
+# every placeholder the docs use, filled above or by hand (an unfilled one stops the build)
+PLACEHOLDERS = ("FLAGS_TABLE", "QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE", *TABLES, "REPORT_SIZE_LATENCY",
+                "COMPARISON_NOTES")
+left = [k for k in PLACEHOLDERS if re.search(rf"\b{k}\b", "\n".join(parts))]
+if left:
+    sys.exit(f"README.md not written: placeholders left unfilled: {', '.join(left)}")
 (ROOT / "README.md").write_text("\n".join(parts))
 print(f"README.md: {len(chr(10).join(parts).splitlines())} lines")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 
+import pytest
+
 from tests.tiny_data import write_dataset
 from utils.experiments import GRID, main
 
@@ -37,3 +39,12 @@ def test_only_rerun_keeps_the_other_runs_rows(tmp_path):
     table = (out / "results.md").read_text()
     assert "| dec |" in table and "| depth |" in table and "| conv |" in table
     assert 0 <= rows[2]["best_recall"] <= 100 and rows[2]["epochs"] == 2
+
+
+def test_merge_refuses_rows_of_another_schedule():
+    from utils.experiments import merge_rows
+
+    old = [{"run": "dec", "schedule": "cpu"}, {"run": "depth", "schedule": "cpu"}]
+    assert [r["run"] for r in merge_rows(old, [{"run": "dec", "schedule": "cpu", "x": 1}])] == ["dec", "depth"]
+    with pytest.raises(SystemExit, match=r"results.json holds runs of another schedule than 'quick' \(depth\)"):
+        merge_rows(old, [{"run": "dec", "schedule": "quick"}], "results.json")

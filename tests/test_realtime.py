@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -369,6 +370,8 @@ def test_bf16_precision_runs_close_to_fp32(ckpt):
     assert float((a - b).abs().max()) < 0.05 * float(a.abs().max()) + 1e-3
 
 
+@pytest.mark.skipif(not (shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")),
+                    reason="torch.compile on CPU needs a C++ compiler")
 def test_compiled_network_matches_eager_heatmaps_and_corners(ckpt, tmp_path, monkeypatch):
     """torch.compile of the folded model (fp32): same heatmaps within 1e-4, same corners."""
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))  # no cache from other runs

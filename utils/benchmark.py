@@ -89,21 +89,27 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
     fast (BatchNorm folded, weights and input in bf16 (CPU) / fp16 (CUDA), channels_last)."""
     m = copy.deepcopy(model).eval().to(device)
     x = torch.randn(1, 3, size, size, device=device)
+    # ours runs as the detector does, the last stack's heatmap only (the first is computed, not upsampled)
+    kw = {"last_only": True} if isinstance(m, StackedHourglass) else {}
     if mode == "fp32":
         def run():
             with torch.inference_mode():
-                return m(x)
+                return m(x, **kw)
         return run
     cl = torch.channels_last
     if mode == "compiled":
         from utils.runtime import compiled_inference
 
-        net = compiled_inference(m, "bf16" if device.type == "cpu" else "fp16", device)
+        net = compiled_inference(m, compiled_precision(device), device)
 
         def run_c():
             return net(x)
         t0 = time.perf_counter()
-        run_c()  # compiles
+        try:
+            run_c()  # compiles
+        except RuntimeError as e:
+            print(f"note: no compiled rows ({e})", file=sys.stderr)
+            return None
         run_c.compile_s = time.perf_counter() - t0
         return run_c
     if mode == "fast":
@@ -115,7 +121,7 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
 
         def run_fast():
             with torch.inference_mode():
-                return m(xf)
+                return m(xf, **kw)
         return run_fast
     dtype = torch.bfloat16 if mode == "bf16" else torch.float16
     m = m.to(memory_format=cl)
@@ -123,8 +129,15 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
 
     def run_amp():
         with torch.inference_mode(), torch.autocast(device.type, dtype=dtype):
-            return m(xc)
+            return m(xc, **kw)
     return run_amp
+
+
+def compiled_precision(device: torch.device) -> str:
+    """What ``--precision auto`` gives the compiled path: bf16 on CPUs with native bf16, else fp32; fp16 on CUDA."""
+    if device.type == "cuda":
+        return "fp16"
+    return "bf16" if cpu_has_fast_bf16() else "fp32"
 
 
 def count_flops(model: torch.nn.Module, size: int) -> float:
@@ -176,11 +189,16 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
             modes.append("compiled")
         fns, info = {}, {}
         for mode in modes:
-            fns[f"ours {mode}"] = forward_fn(ours, size, mode, device)
+            f = forward_fn(ours, size, mode, device)
+            if f is None:  # the compiled path failed (reported): no compiled rows
+                continue
+            fns[f"ours {mode}"] = f
             info[f"ours {mode}"] = ("ours", mode, size, flops)
             if peer is not None and mode != "fast":  # the peer has no BatchNorm folding of its own
-                fns[f"peer {mode}"] = forward_fn(peer, psize, mode, device)
-                info[f"peer {mode}"] = ("peer", mode, psize, pflops)
+                f = forward_fn(peer, psize, mode, device)
+                if f is not None:
+                    fns[f"peer {mode}"] = f
+                    info[f"peer {mode}"] = ("peer", mode, psize, pflops)
         if device.type == "cpu" and not args.no_onnx:
             f = onnx_fn(ours, size, threads, tmp)
             if f is not None:
@@ -196,7 +214,7 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
             half = "bf16" if device.type == "cpu" else "fp16"
             if mode == "compiled":
                 note = "; ".join(x for x in (note, f"compiled in {fns[k].compile_s:.0f} s") if x)
-            prec = {"fast": f"{half} folded", "compiled": f"{half} compiled"}.get(mode, mode)
+            prec = {"fast": f"{half} folded", "compiled": f"{compiled_precision(device)} compiled"}.get(mode, mode)
             gf = fl / (m / 1e3) / 1e9 if fl else None
             rows.append(Row("inference", f"{who} {prec}", s, 1, prec, m, p, len(t), gf, "GFLOP/s", note,
                             {"gflop": fl / 1e9 if fl else None}))
@@ -412,7 +430,8 @@ def check_targets(rows: list[Row]) -> list[dict]:
 
     out = []
     fast = cpu_has_fast_bf16()
-    for label, case in (("eager", "ours bf16 folded" if fast else "ours fp32"), ("--compile", "ours bf16 compiled")):
+    for label, case in (("eager", "ours bf16 folded" if fast else "ours fp32"),
+                        ("--compile", f"ours {compiled_precision(torch.device('cpu'))} compiled")):
         auto = get("inference", case, 495)
         if auto:
             out.append({"target": f"inference 495, --precision auto ({label}) <= 100 ms", "measured": auto.median_ms,

@@ -74,22 +74,31 @@ def run_grid(data_dir: str, out: Path, schedule: str, seed: int = 0, pretrained:
         wall = time.time() - t0
         history = result["history"]
         write_history(run_dir / "history.csv", history)
-        rows.append(result_row(name, figure, history, wall, precision, cfg.input_size, cfg.features))
+        rows.append(result_row(name, figure, history, wall, precision, cfg.input_size, cfg.features, schedule))
     return rows
 
 
 def result_row(name: str, figure: str, history: list[dict], wall_s: float, precision: str,
-               input_size: int, features: int) -> dict:
+               input_size: int, features: int, schedule: str) -> dict:
     """One table row: the best epoch's and the last epoch's validation metrics."""
     best = max(history, key=_score)
     last = history[-1]
-    return {"run": name, "figure": figure, "epochs": len(history), "best_epoch": int(best["epoch"]),
+    return {"run": name, "figure": figure, "schedule": schedule, "epochs": len(history),
+            "best_epoch": int(best["epoch"]),
             "wall_min": wall_s / 60, "precision": precision, "input_size": input_size, "features": features,
             **{f"best_{m}": best[f"val_{m}"] for m in METRICS}, **{f"last_{m}": last[f"val_{m}"] for m in METRICS}}
 
 
-def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
-    """Rows of a partial rerun (``--only``) replace their namesakes; the other runs keep their rows, in grid order."""
+def merge_rows(old: list[dict], new: list[dict], path: Path | str = "results.json") -> list[dict]:
+    """Rows of a partial rerun (``--only``) replace their namesakes; the other runs keep their rows, in grid order.
+
+    Rows of another schedule are not mixed into one table: that is an error naming the file.
+    """
+    for r in new:
+        other = [o["run"] for o in old if o.get("schedule") != r["schedule"] and o["run"] != r["run"]]
+        if other:
+            raise SystemExit(f"error: {path} holds runs of another schedule than {r['schedule']!r} "
+                             f"({', '.join(other)}); write this run elsewhere with --out")
     by_name = {r["run"]: r for r in old}
     by_name.update({r["run"]: r for r in new})
     order = [g[0] for g in GRID]
@@ -188,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                     [s for s in args.only.split(",") if s] or None, show_progress=not args.quick)
     results_json = out / "results.json"
     if args.only and results_json.is_file():
-        rows = merge_rows(json.loads(results_json.read_text()), rows)
+        rows = merge_rows(json.loads(results_json.read_text()), rows, results_json)
     results_json.write_text(json.dumps(rows, indent=1))
     table = markdown_table(rows, schedule)
     (out / "results.md").write_text(table)

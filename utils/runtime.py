@@ -85,14 +85,20 @@ def compiled_inference(model: torch.nn.Module, precision: str, device: torch.dev
     compiled = torch.compile(m, dynamic=False)
     kw = {"last_only": True} if isinstance(model, StackedHourglass) else {}
 
+    compiled_once = []
+
     def run(x: torch.Tensor) -> list[torch.Tensor]:
         x = x.to(device, dtype, non_blocking=True).contiguous(memory_format=torch.channels_last)
         # freezing is read when a graph compiles: patch it for this model's calls only
         with torch.inference_mode(), inductor_config.patch(freezing=True):
-            try:
+            if compiled_once:
                 return compiled(x, **kw)
+            try:
+                out = compiled(x, **kw)
             except Exception as e:  # inductor's errors (no C++ compiler, unsupported op) are many types
                 raise RuntimeError(f"--compile: torch.compile failed ({type(e).__name__}: {str(e)[:300]}); "
                                    f"on CPU it needs a C++ compiler (gcc or clang); run without --compile") from e
+            compiled_once.append(True)
+            return out
 
     return run
