@@ -18,7 +18,7 @@ for key in ("QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE"):
     if p.exists():
         head = head.replace(key, p.read_text().rstrip("\n"))
 # tables written by the tools themselves, so that the README cannot drift from them
-TABLES = {"RESULTS_TABLE": ROOT / "results" / "results.md"}
+TABLES = {"RESULTS_TABLE": ROOT / "results" / "results.md", "BENCHMARK_TABLE": ROOT / "results" / "benchmark.md"}
 
 
 def section(name: str) -> str:
