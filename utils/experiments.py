@@ -130,7 +130,7 @@ def markdown_table(rows: list[dict], schedule: str) -> str:
         lines.append(f"| {r['run']} | {r['figure']} | {vals} | {r['best_epoch'] + 1} / {r['epochs']} | {last} "
                      f"| {r['wall_min']:.1f} min | {r.get('precision', '-')} "
                      f"| {r.get('input_size', '-')} / {r.get('features', '-')} |")
-    lines.append("| report (real data, MPII-pretrained DEC) | README | 54.830 | 97.727 | 79.804 | 41.202 | 14.815 "
+    lines.append("| report (real data, MPII-pretrained DEC) | - | 54.830 | 97.727 | 79.804 | 41.202 | 14.815 "
                  "| - / 200 | - | 170 min (GPU) | fp32 | 495 / 256 |")
     lines.append("")
     lines.append(f"Schedule `{schedule}`: {json.dumps(SCHEDULES[schedule])}; RMSprop, lr divided by 10 every "
