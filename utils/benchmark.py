@@ -167,6 +167,9 @@ def onnx_fn(model: torch.nn.Module, size: int, threads: int, tmp: Path) -> Calla
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
+    # no busy-waiting after a run: its spinning threads slowed the next interleaved call (ours fp32 at 256
+    # measured 1.25x the peer with it, 1.01x without)
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     feed = {"x": x.numpy()}
     return lambda: sess.run(None, feed)
