@@ -218,6 +218,12 @@ def _fold(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> None:
 
 
 @torch.no_grad()
+def inference_kwargs(model: nn.Module) -> dict:
+    """Forward keywords for inference: ``last_only`` for a StackedHourglass (a detector reads only the
+    last heatmap), none for another network (the benchmark's peer)."""
+    return {"last_only": True} if isinstance(model, StackedHourglass) else {}
+
+
 def fold_batchnorm(model: StackedHourglass) -> StackedHourglass:
     """Inference copy with every BatchNorm that follows a convolution folded into it (same outputs).
 

@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.hourglass import StackedHourglass, build_model, fold_batchnorm
+from models.hourglass import StackedHourglass, build_model, fold_batchnorm, inference_kwargs
 from utils.engine import heatmap_loss, optimizer_step
-from utils.runtime import cpu_has_fast_bf16
+from utils.runtime import cpu_has_fast_bf16, resolve_precision
 
 FULL_MODEL = {"channels": "dec", "depth": True, "stacks": 2, "blocks": 1, "features": 256, "joints": 1}
 PEER_MULTIPLE = 64  # the peer's hourglass upsamples by exact factors of 2: its input must be a multiple of 64
@@ -89,8 +89,7 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
     fast (BatchNorm folded, weights and input in bf16 (CPU) / fp16 (CUDA), channels_last)."""
     m = copy.deepcopy(model).eval().to(device)
     x = torch.randn(1, 3, size, size, device=device)
-    # ours runs as the detector does, the last stack's heatmap only (the first is computed, not upsampled)
-    kw = {"last_only": True} if isinstance(m, StackedHourglass) else {}
+    kw = inference_kwargs(m)  # ours runs as the detector does: the last stack's heatmap only
     if mode == "fp32":
         def run():
             with torch.inference_mode():
@@ -100,7 +99,7 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
     if mode == "compiled":
         from utils.runtime import compiled_inference
 
-        net = compiled_inference(m, compiled_precision(device), device)
+        net = compiled_inference(m, resolve_precision("auto", device), device)
 
         def run_c():
             return net(x)
@@ -131,13 +130,6 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
         with torch.inference_mode(), torch.autocast(device.type, dtype=dtype):
             return m(xc, **kw)
     return run_amp
-
-
-def compiled_precision(device: torch.device) -> str:
-    """What ``--precision auto`` gives the compiled path: bf16 on CPUs with native bf16, else fp32; fp16 on CUDA."""
-    if device.type == "cuda":
-        return "fp16"
-    return "bf16" if cpu_has_fast_bf16() else "fp32"
 
 
 def count_flops(model: torch.nn.Module, size: int) -> float:
@@ -180,6 +172,8 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
     peer = peer_model()
     threads = torch.get_num_threads()
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    half = "bf16" if device.type == "cpu" else "fp16"  # the folded fast path's dtype
+    auto = resolve_precision("auto", device)  # the compiled path's
     for size in args.sizes:
         psize = peer_input(size)
         flops = count_flops(ours, size)
@@ -214,10 +208,9 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
             m, p = _stats(t)
             med[k] = m
             note = "peer input padded to a multiple of 64" if who == "peer" and s != size else ""
-            half = "bf16" if device.type == "cpu" else "fp16"
             if mode == "compiled":
                 note = "; ".join(x for x in (note, f"compiled in {fns[k].compile_s:.0f} s") if x)
-            prec = {"fast": f"{half} folded", "compiled": f"{compiled_precision(device)} compiled"}.get(mode, mode)
+            prec = {"fast": f"{half} folded", "compiled": f"{auto} compiled"}.get(mode, mode)
             gf = fl / (m / 1e3) / 1e9 if fl else None
             rows.append(Row("inference", f"{who} {prec}", s, 1, prec, m, p, len(t), gf, "GFLOP/s", note,
                             {"gflop": fl / 1e9 if fl else None}))
@@ -434,7 +427,7 @@ def check_targets(rows: list[Row]) -> list[dict]:
     out = []
     fast = cpu_has_fast_bf16()
     for label, case in (("eager", "ours bf16 folded" if fast else "ours fp32"),
-                        ("--compile", f"ours {compiled_precision(torch.device('cpu'))} compiled")):
+                        ("--compile", f"ours {resolve_precision('auto', torch.device('cpu'))} compiled")):
         auto = get("inference", case, 495)
         if auto:
             out.append({"target": f"inference 495, --precision auto ({label}) <= 100 ms", "measured": auto.median_ms,

@@ -182,7 +182,7 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
     ``compile``: the folded model through ``torch.compile`` (``utils.runtime.compiled_inference``);
     the first frame then takes tens of seconds.
     """
-    from models.hourglass import StackedHourglass
+    from models.hourglass import inference_kwargs
     from utils.runtime import autocast, compiled_inference, memory_format
 
     if compile:
@@ -190,7 +190,7 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
         return lambda x: fast(x)[-1].float()
     mem = memory_format(precision, device)
     model = model.eval().to(device).to(memory_format=mem)
-    kw = {"last_only": True} if isinstance(model, StackedHourglass) else {}
+    kw = inference_kwargs(model)
 
     def run(x: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode(), autocast(precision, device):

@@ -39,12 +39,14 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return "bf16" if cpu_has_fast_bf16() else "fp32"
 
 
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
 def autocast(precision: str, device: torch.device):
     """Autocast context for the resolved precision (a no-op for fp32)."""
     if precision == "fp32":
         return contextlib.nullcontext()
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
-    return torch.autocast(device_type=device.type, dtype=dtype)
+    return torch.autocast(device_type=device.type, dtype=DTYPES[precision])
 
 
 def memory_format(precision: str, device: torch.device) -> torch.memory_format:
@@ -54,9 +56,6 @@ def memory_format(precision: str, device: torch.device) -> torch.memory_format:
 
 def needs_grad_scaler(precision: str, device: torch.device) -> bool:
     return precision == "fp16" and device.type == "cuda"
-
-
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def compiled_inference(model: torch.nn.Module, precision: str, device: torch.device):
@@ -70,7 +69,7 @@ def compiled_inference(model: torch.nn.Module, precision: str, device: torch.dev
     """
     import torch._inductor.config as inductor_config
 
-    from models.hourglass import StackedHourglass, fast_inference_model, fold_batchnorm
+    from models.hourglass import StackedHourglass, fast_inference_model, fold_batchnorm, inference_kwargs
 
     dtype = DTYPES[precision]
     if not isinstance(model, StackedHourglass):  # another network (the benchmark's peer): cast only
@@ -83,7 +82,7 @@ def compiled_inference(model: torch.nn.Module, precision: str, device: torch.dev
         m = fast_inference_model(model, dtype)
     m = m.eval().to(device)
     compiled = torch.compile(m, dynamic=False)
-    kw = {"last_only": True} if isinstance(model, StackedHourglass) else {}
+    kw = inference_kwargs(model)
 
     compiled_once = []
 
