@@ -11,6 +11,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
@@ -48,7 +49,7 @@ def list_samples(split_dir: str | os.PathLike) -> list[SampleFiles]:
     return out
 
 
-DEPTH_NORMS = ("max", "height")
+DEPTH_NORMS = ("max", "height", "plane")
 HEIGHT_RANGE_M = 0.08  # `height` mode: 0..8 cm above the table fills [0, 1]
 
 
@@ -77,13 +78,67 @@ def table_plane(depth_m: np.ndarray, step: int = 8, iters: int = 3) -> np.ndarra
     return (rows + cols).astype(np.float32)
 
 
+def table_plane_inverse(depth_m: np.ndarray, step: int = 8, hypotheses: int = 96, iters: int = 3) -> np.ndarray:
+    """Depth of the dominant plane (the table) at every pixel, for any camera tilt; 0 where none fits.
+
+    A plane seen by a pinhole camera has an inverse depth that is linear in (row, col), whatever the
+    intrinsics, so the fit needs none: RANSAC on a subsampled grid picks the plane that holds the most
+    readings (the table, not the floor past its edge nor a box top), then least squares on the points
+    on or behind it refines it (the towel lies in front). The hypotheses come from a fixed seed: the
+    same frame always gives the same plane, in training, evaluation and live.
+    """
+    h, w = depth_m.shape
+    rr, cc = np.mgrid[0:h:step, 0:w:step]
+    z = depth_m[::step, ::step].astype(np.float64)
+    keep = (z > 0) & np.isfinite(z)
+    if keep.sum() < 3:
+        return np.zeros((h, w), np.float32)
+    a = np.stack([rr[keep], cc[keep], np.ones(int(keep.sum()))], axis=1).astype(np.float64)
+    zk = z[keep]
+    inv = 1.0 / zk
+    tol = 0.006 + 0.004 * zk ** 2  # metres: a plane's readings scatter by the sensor noise, which grows with z
+    rng = np.random.default_rng(0)
+    best, best_count = None, -1
+    for _ in range(hypotheses):
+        pick = rng.choice(len(zk), 3, replace=False)
+        try:
+            coef = np.linalg.solve(a[pick], inv[pick])
+        except np.linalg.LinAlgError:
+            continue
+        pred = a @ coef
+        with np.errstate(divide="ignore"):
+            zp = np.where(pred > 0, 1.0 / pred, np.inf)
+        count = int(np.count_nonzero(np.abs(zp - zk) < tol))
+        if count > best_count:
+            best, best_count = coef, count
+    if best is None:
+        return np.zeros((h, w), np.float32)
+    coef = best
+    for _ in range(iters):
+        pred = a @ coef
+        with np.errstate(divide="ignore"):
+            zp = np.where(pred > 0, 1.0 / pred, np.inf)
+        resid = zp - zk  # > 0: the reading is in front of the plane
+        sel = (resid < np.minimum(tol, 0.004)) & (resid > -tol)
+        if sel.sum() < 3:
+            break
+        coef, *_ = np.linalg.lstsq(a[sel], inv[sel], rcond=None)
+    rows = (coef[0] * np.arange(h, dtype=np.float64))[:, None]
+    cols = (coef[1] * np.arange(w, dtype=np.float64) + coef[2])[None, :]
+    pred = rows + cols
+    with np.errstate(divide="ignore"):
+        return np.where(pred > 0, 1.0 / pred, 0.0).astype(np.float32)
+
+
 def normalise_depth(depth_m: np.ndarray, mode: str = "max") -> np.ndarray:
     """Depth in [0, 1] for the network; invalid pixels stay 0.
 
     ``max`` divides by the maximum valid depth, as the report does. ``height`` gives the height
     above the fitted table plane over ``HEIGHT_RANGE_M``: a towel a few millimetres thick is a
     fraction of a percent of the depth at 1.6 m, lost in the 8-bit edge and contour channels,
-    but fills many grey levels as height.
+    but fills many grey levels as height. ``plane`` is the same height above a plane fitted in
+    inverse depth (:func:`table_plane_inverse`): exact for a tilted camera, robust to the floor past
+    the table's edge and to objects on it.
     """
     if mode == "max":
         return (depth_m / float(depth_m.max())).astype(np.float32)
@@ -91,6 +146,11 @@ def normalise_depth(depth_m: np.ndarray, mode: str = "max") -> np.ndarray:
         valid = depth_m > 0
         hgt = (table_plane(depth_m) - depth_m) / HEIGHT_RANGE_M
         return np.where(valid, np.clip(hgt, 0.0, 1.0), 0.0).astype(np.float32)
+    if mode == "plane":
+        valid = depth_m > 0
+        plane = table_plane_inverse(depth_m)
+        hgt = (plane - depth_m) / HEIGHT_RANGE_M
+        return np.where(valid & (plane > 0), np.clip(hgt, 0.0, 1.0), 0.0).astype(np.float32)
     raise ValueError(f"unknown depth normalisation {mode!r}; choose one of {', '.join(DEPTH_NORMS)}")
 
 
@@ -105,11 +165,21 @@ class DataConfig:
     rotate: float = 0.0
     seed: int = 0
     depth_norm: str = "max"
+    scale_aug: float = 0.0
+    warp_aug: float = 0.0
+    noise_aug: float = 0.0
 
 
-def augment(image: np.ndarray, corners: np.ndarray, rng: np.random.Generator, rotate_deg: float
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """The report's training augmentation: flip, 80% crop rescaled, optional rotation."""
+def augment(image: np.ndarray, corners: np.ndarray, rng: np.random.Generator, rotate_deg: float,
+            scale: float = 0.0, warp: float = 0.0, noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The report's training augmentation (flip, 80% crop rescaled, optional rotation), then the wide ones.
+
+    ``scale`` > 0 zooms by a log-uniform factor in [1/(1+scale), 1+scale] about a random point, ``warp`` > 0
+    moves the image's corners by up to that fraction of its size (a small perspective change: another
+    camera tilt), both in one homography with the corners moved along; ``noise`` > 0 adds depth noise of
+    up to that standard deviation (normalised units), random holes and a slight blur: another sensor.
+    The draws happen only for the steps that are on, so the report's recipe draws what it always drew.
+    """
     if rng.random() < 0.5:
         image, corners = T.hflip(image, corners)
     if rng.random() < 0.5:
@@ -119,7 +189,37 @@ def augment(image: np.ndarray, corners: np.ndarray, rng: np.random.Generator, ro
         image, corners = T.crop_rescale(image, corners, top, left, ch, cw)
     if rotate_deg > 0:
         image, corners = T.rotate(image, corners, float(rng.uniform(-rotate_deg, rotate_deg)))
+    if scale > 0 or warp > 0:
+        h, w = image.shape[:2]
+        zoom = float(np.exp(rng.uniform(-np.log1p(scale), np.log1p(scale)))) if scale > 0 else 1.0
+        centre = np.array([rng.uniform(0.3, 0.7) * (w - 1), rng.uniform(0.3, 0.7) * (h - 1)])
+        src = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+        dst = (src - centre) * zoom + centre
+        if warp > 0:
+            dst = dst + rng.uniform(-warp, warp, (4, 2)) * np.array([w, h])
+        image, corners = T.homography(image, corners, src, dst)
+    if noise > 0:
+        image = _sensor_noise(image, rng, noise)
     return image, corners
+
+
+def _sensor_noise(image: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """Blur (sometimes), Gaussian noise on the valid readings and a few holes, on a normalised depth image."""
+    img = image.astype(np.float32, copy=True)
+    valid = img > 0
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.3, 1.2)))
+    sigma = float(rng.uniform(0, noise))
+    img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(sigma)
+    holes = np.zeros(img.shape[:2], np.uint8)
+    for _ in range(int(rng.poisson(3))):
+        r, c = int(rng.integers(0, img.shape[0])), int(rng.integers(0, img.shape[1]))
+        cv2.circle(holes, (c, r), int(rng.integers(1, 7)), 1, -1)
+    drop = holes.astype(bool) | ~valid
+    if img.ndim == 3:
+        drop = drop[..., None] & np.ones(img.shape, bool)
+    img[drop] = 0.0
+    return np.clip(img, 0.0, 1.0)
 
 
 class CornerDataset(Dataset):
@@ -192,7 +292,7 @@ class CornerDataset(Dataset):
         image, corners, _ = self.load(idx)
         if cfg.augment:
             rng = np.random.default_rng([cfg.seed, self.epoch, idx])
-            image, corners = augment(image, corners, rng, cfg.rotate)
+            image, corners = augment(image, corners, rng, cfg.rotate, cfg.scale_aug, cfg.warp_aug, cfg.noise_aug)
         if cfg.depth:
             chans = make_channels(image if image.ndim == 2 else image[:, :, 0], cfg.channels)
         else:

@@ -134,6 +134,8 @@ def rasterize_sparse(rcz: np.ndarray, faces: np.ndarray, shape: tuple[int, int])
     eps = -1e-9
     inside = (b0 >= eps) & (b1 >= eps) & (b2 >= eps)
     f, pr, pc, b0, b1, b2 = fid[local[inside]], pr[inside], pc[inside], b0[inside], b1[inside], b2[inside]
+    if len(f) == 0:  # bounding boxes touched pixels, but no pixel centre lies inside a triangle
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
     iz = b0 / z[f, 0] + b1 / z[f, 1] + b2 / z[f, 2]  # 1/z is linear in screen space
     zz = 1.0 / iz
     pix = pr * w + pc
@@ -173,12 +175,16 @@ class Render:
 
 def render(cloth: Cloth, cam: Camera) -> Render:
     """Render the towel on the table with ``cam``."""
+    return render_layers(cloth, cam, cam.table_depth())
+
+
+def render_layers(cloth: Cloth, cam: Camera, table: np.ndarray) -> Render:
+    """Render the towel in front of a background depth map ``table`` (the table, or a whole scene)."""
     ny, nx = cloth.grid
     faces = grid_faces(ny, nx)
     rcz = cam.project(cloth.verts.reshape(-1, 3))
     shape = (cam.height_px, cam.width_px)
     pix, f, b, zz = rasterize_sparse(rcz, faces, shape)
-    table = cam.table_depth()
     # the cloth never goes below the table; where a vertex touches it, the table wins
     keep = zz < table.ravel()[pix]
     pix, f, b, zz = pix[keep], f[keep], b[keep], zz[keep]

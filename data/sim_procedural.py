@@ -91,7 +91,8 @@ def curl_corners(verts: np.ndarray, uv: np.ndarray, rng: np.random.Generator, pr
     return {"curled": done}
 
 
-def fold(verts: np.ndarray, p0: np.ndarray, n: np.ndarray, under: bool = False) -> np.ndarray:
+def fold(verts: np.ndarray, p0: np.ndarray, n: np.ndarray, under: bool = False,
+         thickness: float = THICKNESS) -> np.ndarray:
     """Fold the part with ``(xy - p0) . n > 0`` over the line (or under it), with a rounded crease.
 
     The flap is mirrored across the line; on top, it rests on the height map of
@@ -106,32 +107,32 @@ def fold(verts: np.ndarray, p0: np.ndarray, n: np.ndarray, under: bool = False) 
         return verts
     rest = flat[~flap]
     near = np.abs(s) < 0.03
-    base_h = float(flat[near & ~flap, 2].max()) if np.any(near & ~flap) else THICKNESS / 2
-    R = max(THICKNESS, 0.5 * (base_h + THICKNESS))
+    base_h = float(flat[near & ~flap, 2].max()) if np.any(near & ~flap) else thickness / 2
+    R = max(thickness, 0.5 * (base_h + thickness))
     sf = s[flap]
     theta = np.minimum(sf / R, math.pi)
     beyond = np.maximum(sf - math.pi * R, 0.0)
     perp = np.where(sf < math.pi * R, R * np.sin(theta), -beyond)
     new = flat[flap].copy()
     new[:, :2] = flat[flap, :2] - np.outer(sf, n) + np.outer(perp, n)
-    detail = flat[flap, 2] - THICKNESS / 2  # the flap's own wrinkles, flipped and damped
+    detail = flat[flap, 2] - thickness / 2  # the flap's own wrinkles, flipped and damped
     if not under:
-        arc_z = THICKNESS / 2 + R - R * np.cos(theta)
+        arc_z = thickness / 2 + R - R * np.cos(theta)
         support = _height_map(rest)(new)
         support = np.where(np.isfinite(support), support, 0.0)
-        z = np.maximum(support + THICKNESS, THICKNESS / 2) + 0.3 * detail
+        z = np.maximum(support + thickness, thickness / 2) + 0.3 * detail
         z = np.where(sf < math.pi * R, np.maximum(arc_z, z), z)
         new[:, 2] = z
         flat[flap] = new
     else:
-        arc_z = THICKNESS / 2 + R + R * np.cos(theta)
-        new[:, 2] = np.where(sf < math.pi * R, arc_z, THICKNESS / 2 + 0.3 * np.maximum(detail, 0))
+        arc_z = thickness / 2 + R + R * np.cos(theta)
+        new[:, 2] = np.where(sf < math.pi * R, arc_z, thickness / 2 + 0.3 * np.maximum(detail, 0))
         flat[flap] = new
         # lift the rest over the tucked flap, fading out over a few centimetres
         lookup = _height_map(new, pad=2)
         below = lookup(rest)
         covered = np.isfinite(below)
-        lift = np.where(covered, below + THICKNESS - rest[:, 2] + THICKNESS / 2, 0.0)
+        lift = np.where(covered, below + thickness - rest[:, 2] + thickness / 2, 0.0)
         rest = rest.copy()
         rest[:, 2] += np.maximum(lift, 0.0)
         flat[~flap] = rest
@@ -159,7 +160,7 @@ def _random_fold_line(verts: np.ndarray, rng: np.random.Generator, half: bool) -
     return centre + off * n, n
 
 
-def tuck_corner(verts: np.ndarray, k: int, depth: float) -> np.ndarray:
+def tuck_corner(verts: np.ndarray, k: int, depth: float, thickness: float = THICKNESS) -> np.ndarray:
     """Fold corner ``k`` (tape order) under the cloth along a line ``depth`` m from it."""
     ny, nx = verts.shape[:2]
     idx = [(0, 0), (0, nx - 1), (ny - 1, nx - 1), (ny - 1, 0)]
@@ -167,49 +168,54 @@ def tuck_corner(verts: np.ndarray, k: int, depth: float) -> np.ndarray:
     opposite = verts[idx[(k + 2) % 4]][:2]
     n = corner - opposite
     n = n / max(np.linalg.norm(n), 1e-9)
-    return fold(verts, corner - depth * n, n, under=True)
+    return fold(verts, corner - depth * n, n, under=True, thickness=thickness)
 
 
 STATES = ("flat", "fold1", "fold2", "crumple")
 
 
 def make_state(kind: str, length: float, width: float, tape: float, rng: np.random.Generator,
-               spacing: float = 0.01) -> Cloth:
-    """Build one towel state of ``kind`` centred on the origin."""
+               spacing: float = 0.01, thickness: float = THICKNESS, wrinkle_scale: float = 1.0) -> Cloth:
+    """Build one towel state of ``kind`` centred on the origin.
+
+    ``thickness`` is one layer's (the stacking height of folds); ``wrinkle_scale`` multiplies the
+    wrinkle amplitudes: a limp cloth (> 1) wrinkles more than a stiff one (< 1).
+    """
+    t, ws = thickness, wrinkle_scale
     verts = flat_grid(length, width, spacing)
     cloth = Cloth(verts, length, width, tape, {"kind": kind})
     uv = cloth.uv()
     info: dict = {"kind": kind}
     if kind == "flat":
-        verts[..., 2] = wrinkles(uv, rng, rng.uniform(0.002, 0.006), 2, int(rng.integers(1, 4)))
+        verts[..., 2] = wrinkles(uv, rng, ws * rng.uniform(0.002, 0.006), 2, int(rng.integers(1, 4)))
         info.update(curl_corners(verts, uv, rng, 0.3))
     elif kind in ("fold1", "fold2"):
-        verts[..., 2] = wrinkles(uv, rng, rng.uniform(0.002, 0.005), 2, int(rng.integers(0, 3)))
+        verts[..., 2] = wrinkles(uv, rng, ws * rng.uniform(0.002, 0.005), 2, int(rng.integers(0, 3)))
         lines = []
         for _ in range(1 if kind == "fold1" else 2):
             half = bool(rng.uniform() < 0.35)
             p0, n = _random_fold_line(verts, rng, half)
-            verts = fold(verts, p0, n)
+            verts = fold(verts, p0, n, thickness=t)
             lines.append({"point": p0.tolist(), "normal": n.tolist(), "half": half})
         info["folds"] = lines
         info.update(curl_corners(verts, uv, rng, 0.2))
     elif kind == "crumple":
-        verts[..., 2] = wrinkles(uv, rng, rng.uniform(0.006, 0.014), 3, int(rng.integers(3, 8)))
+        verts[..., 2] = wrinkles(uv, rng, ws * rng.uniform(0.006, 0.014), 3, int(rng.integers(3, 8)))
         tucks = []
         for k in range(4):
             if rng.uniform() < 0.22:
                 d = rng.uniform(0.03, 0.08)
-                verts = tuck_corner(verts, k, d)
+                verts = tuck_corner(verts, k, d, t)
                 tucks.append(k)
         info["tucked"] = tucks
         if rng.uniform() < 0.4:
             p0, n = _random_fold_line(verts, rng, False)
-            verts = fold(verts, p0, n)
+            verts = fold(verts, p0, n, thickness=t)
             info["folds"] = [{"point": p0.tolist(), "normal": n.tolist(), "half": False}]
         info.update(curl_corners(verts, uv, rng, 0.3))
     else:
         raise ValueError(f"unknown state {kind!r}; expected one of {STATES}")
-    verts[..., 2] = np.maximum(verts[..., 2], THICKNESS / 2)
+    verts[..., 2] = np.maximum(verts[..., 2], t / 2)
     cloth.verts = verts
     cloth.info = info
     return cloth

@@ -66,6 +66,10 @@ class GenParams:
     # chance that a corner's tape wraps round onto the back face (else top face only);
     # calibrates how often a flipped corner still counts as visible
     tape_back_prob: float = 0.5
+    # "report": the calibrated profile above (the report's camera, sensor and towel); "wide": every factor
+    # drawn per sample from data.synthetic_wide.WideParams, with the overrides in ``wide``
+    profile: str = "report"
+    wide: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -130,6 +134,12 @@ def generate_sample(params: GenParams, index: int) -> tuple[dict, dict]:
 
 
 def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generator) -> tuple[dict, dict]:
+    if params.profile == "wide":
+        from data.synthetic_wide import attempt_wide
+
+        return attempt_wide(params, index, attempt, rng)
+    if params.profile != "report":
+        raise ValueError(f"unknown profile {params.profile!r}; expected report or wide")
     kinds = list(params.state_mix)
     probs = np.array([params.state_mix[k] for k in kinds], float)
     kind = str(rng.choice(kinds, p=probs / probs.sum()))
@@ -347,6 +357,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1, help="processes (output does not depend on it)")
     ap.add_argument("--engine", choices=("physics", "procedural"), default="physics")
+    ap.add_argument("--profile", choices=("report", "wide"), default="report",
+                    help="report: the calibrated camera/sensor/towel of the report; wide: camera height, tilt, "
+                         "intrinsics, sensor family, towel and scene drawn per sample (docs/synthetic.md)")
+    ap.add_argument("--wide", action="append", default=[], metavar="KEY=JSON",
+                    help="override one wide-profile range, e.g. --wide 'height_range=[0.6,1.0]' or "
+                         "--wide 'sensor_mix={\"time_of_flight\":1}' (repeatable)")
     ap.add_argument("--val_fraction", type=float, default=0.22)
     ap.add_argument("--depth_format", choices=("uint16", "float"), default="uint16",
                     help="uint16 millimetres with 0 = none, or float32 metres with NaN = none")
@@ -368,9 +384,26 @@ def main(argv: list[str] | None = None) -> int:
         except ImportError:
             ap.error("the physics engine needs the 'mujoco' package (pip install mujoco); "
                      "or use --engine procedural")
+    wide = {}
+    for item in a.wide:
+        key, sep, val = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError("expected KEY=JSON")
+            wide[key.strip()] = json.loads(val)
+        except ValueError as e:
+            ap.error(f"--wide {item!r}: {e}")
+    if wide and a.profile != "wide":
+        ap.error("--wide needs --profile wide")
+    try:
+        from data.synthetic_wide import WideParams
+
+        WideParams.from_overrides(wide)
+    except (ValueError, TypeError) as e:
+        ap.error(f"--wide: {e}")
     params = GenParams(num=a.num, seed=a.seed, engine=a.engine, val_fraction=a.val_fraction,
                        depth_format=a.depth_format, min_tape_px=a.min_tape_px, fx=a.fx, fy=a.fy,
-                       cam_height=a.cam_height, physics_timestep=a.physics_timestep)
+                       cam_height=a.cam_height, physics_timestep=a.physics_timestep, profile=a.profile, wide=wide)
     generate(a.out, params, workers=a.workers, force=a.force, resume=a.resume, progress=not a.quiet)
     return 0
 

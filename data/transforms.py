@@ -60,6 +60,21 @@ def rotate(image: np.ndarray, corners: np.ndarray, degrees: float) -> tuple[np.n
     return out, _outside_to_nan(c, (h, w))
 
 
+def homography(image: np.ndarray, corners: np.ndarray, src: np.ndarray, dst: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Warp by the homography taking the four (x, y) points ``src`` to ``dst``, zeros outside."""
+    h, w = image.shape[:2]
+    m = cv2.getPerspectiveTransform(np.asarray(src, np.float32), np.asarray(dst, np.float32))
+    out = cv2.warpPerspective(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+    if image.ndim == 3 and out.ndim == 2:
+        out = out[:, :, None]
+    xy1 = np.stack([corners[:, 1], corners[:, 0], np.ones(len(corners))], axis=1) @ m.T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.stack([xy1[:, 1] / xy1[:, 2], xy1[:, 0] / xy1[:, 2]], axis=1)
+    return out, _outside_to_nan(c, (h, w))
+
+
 @dataclass(frozen=True)
 class Letterbox:
     """Map between the (cropped) image frame and the square network input."""

@@ -27,6 +27,9 @@ class Config:
     input_size: int = CANVAS
     sigma: float = 7.0
     rotate: float = 0.0
+    scale_aug: float = 0.0
+    warp_aug: float = 0.0
+    noise_aug: float = 0.0
     augment: bool = True
     workers: int = 0
     max_samples: int = 0
@@ -92,12 +95,16 @@ HELP = {
     "depth": "True: read depth (imageN.tif); False: read the RGB image (imageN.png)",
     "channels": "input channels from depth: dec (depth/edges/contours), depth (3 copies), "
                 "conv (learned 1x1 convolution from 1 to 3)",
-    "depth_norm": "depth to [0, 1]: max (divide by the maximum, the report's) or height (height above the "
-                  "fitted table plane, 0..8 cm)",
+    "depth_norm": "depth to [0, 1]: max (divide by the maximum, the report's), height (height above a "
+                  "table plane fitted in depth, 0..8 cm) or plane (the same above a plane fitted robustly in inverse "
+                  "depth: exact for tilted cameras, ignores the floor and clutter)",
     "crop": "crop box of full 480x640 frames, top,left,height,width; 'none' keeps images as they are",
     "input_size": "side of the square network input; the 495 canvas is scaled to it",
     "sigma": "std of the target gaussians, in cropped-frame pixels",
     "rotate": "random rotation within +-DEG during training (0 = off)",
+    "scale_aug": "random zoom by a factor in [1/(1+S), 1+S] during training (0 = off)",
+    "warp_aug": "random perspective warp moving the image corners by up to this fraction of its size (0 = off)",
+    "noise_aug": "random depth noise up to this std (normalised units), holes and blur during training (0 = off)",
     "augment": "flip / crop-and-rescale / rotation augmentation of the training split",
     "workers": "data loader worker processes",
     "max_samples": "use only the first N samples of each split (0 = all); for quick runs",
@@ -137,7 +144,7 @@ HELP = {
 
 CHOICES = {
     "channels": ("dec", "depth", "conv"),
-    "depth_norm": ("max", "height"),
+    "depth_norm": ("max", "height", "plane"),
     "stack_loss": ("all", "last"),
     "device": ("auto", "cpu", "cuda"),
     "precision": ("auto", "fp32", "bf16", "fp16"),

@@ -22,7 +22,8 @@ def data_config(cfg: Config, train: bool) -> DataConfig:
         raise DatasetError(str(e)) from e
     return DataConfig(crop=crop, input_size=cfg.input_size, sigma=cfg.sigma, channels=cfg.channels,
                       depth=cfg.depth, augment=train and cfg.augment, rotate=cfg.rotate, seed=cfg.seed,
-                      depth_norm=cfg.depth_norm)
+                      depth_norm=cfg.depth_norm, scale_aug=cfg.scale_aug, warp_aug=cfg.warp_aug,
+                      noise_aug=cfg.noise_aug)
 
 
 def split_dir(cfg: Config, split: str) -> Path:
