@@ -1,10 +1,15 @@
-"""A structured-light depth sensor (Xtion / Kinect class) applied to an ideal depth frame.
+"""Depth-sensor models applied to an ideal depth frame: structured light, active stereo, time of flight.
 
-Steps, in the order the hardware produces them: lateral smoothing of the
-surface, axial noise whose sigma grows with the square of the distance
-(Nguyen, Izadi and Lovell 2012: 1.2 mm + 1.9 mm * (z - 0.4 m)^2), quantisation
-of the disparity (1/8 px steps), and missing readings (0) at depth
-discontinuities, in the projector's shadow and in a few random holes.
+Structured light (Xtion / Kinect class, ``apply_sensor``; the default dataset's model). Steps, in the
+order the hardware produces them: lateral smoothing of the surface, axial noise whose sigma grows
+with the square of the distance (Nguyen, Izadi and Lovell 2012: 1.2 mm + 1.9 mm * (z - 0.4 m)^2),
+quantisation of the disparity (1/8 px steps), and missing readings (0) at depth discontinuities, in
+the projector's shadow and in a few random holes.
+
+Active stereo (RealSense D4xx, ``apply_stereo``) and time of flight (Azure Kinect / Kinect v2,
+``apply_tof``) follow the team's depth-sensor note (shared/reference/depth-sensors.md);
+``apply_family`` dispatches over ``SENSOR_FAMILIES`` and ``family_params`` draws per-sample
+parameters within the ranges in ``JITTER``.
 """
 
 from __future__ import annotations
@@ -100,3 +105,351 @@ def apply_sensor(depth: np.ndarray, fx: float, rng: np.random.Generator,
     drop[:, drop.shape[1] - rgt:] = True
     out[drop] = 0.0
     return out.astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Active stereo, time of flight, and a dispatcher over the three families. Sources, as keyed in
+# shared/reference/depth-sensors.md: [BKM] Intel, "Tuning depth cameras for best performance";
+# [AG] Grunnet-Jepsen in librealsense #3904/#999; [KES] Keselman et al., CVPRW 2017; [DS] Intel
+# D400 datasheet; [RS4346] librealsense issue #4346 (flying pixels); [AKDC], [AKHW] Azure Kinect
+# depth-camera and hardware pages; [FAN] Fankhauser et al., ICAR 2015; [SAR] Sarbolandi, Lefloch,
+# Kolb, CVIU 2015; [BHA] Bhandari et al., IEEE Sensors 2014 (multipath).
+# ---------------------------------------------------------------------------------------------
+
+SENSOR_FAMILIES = ("structured_light", "active_stereo", "time_of_flight")
+
+
+@dataclass
+class StereoParams:
+    """Active stereo (Intel RealSense D4xx class); metres and pixels. Defaults: D435 [DS], [BKM]."""
+
+    baseline: float = 0.050  # left to right imager; D435 50 mm, D415 55 mm [DS]
+    subpixel: float = 0.08  # disparity RMS, px ("best to use about 0.08") [BKM], [AG]
+    noise_corr: float = 1.5  # correlation radius of the disparity noise (Gaussian sigma), px
+    depth_unit: float = 0.001  # output step: 1 mm depth unit [AG]
+    edge_jump: float = 0.01  # a nearer surface this much in front makes a depth step, metres
+    edge_radius: int = 2  # fattening reach, px (about half the correlation window)
+    flying: float = 0.35  # share of the fattened pixels that read between the two surfaces [RS4346]
+    hole_sigma: float = 2.0  # blob size of the speckle holes (Gaussian sigma), px
+    hole_thresh: float = 2.6  # z-score of the blob field above which a pixel is a hole, at signal_ref
+    hole_gain: float = 0.5  # threshold change per e-fold of signal: weaker return, more holes
+    signal_ref: float = 0.5  # albedo*cos/z^2 of the reference return (albedo 0.5, head on, 1 m)
+    albedo: float = 0.6  # IR albedo assumed when none is given per pixel
+    min_z: float = 0.2  # D435 Min-Z about 0.2 m [DS]
+    max_z: float = 10.0
+    shadow: bool = True  # occlusion: what the right imager cannot see
+    left_band: bool = True  # the left columns the right imager does not overlap [DS]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TofParams:
+    """Time of flight (Azure Kinect NFOV / Kinect v2 class); metres and pixels. Noise: [FAN]."""
+
+    # Fankhauser's Kinect v2 axial sigma: a0 + a1 z + a2 z^2 (+ a3 z^1.5 th^2/(pi/2-th)^2), metres
+    sigma_a0: float = 0.0015
+    sigma_a1: float = -0.0005
+    sigma_a2: float = 0.0003
+    sigma_angle: float = 0.0001
+    albedo_ref: float = 1.0  # sigma scales as sqrt(albedo_ref/albedo): shot noise [AKDC]
+    albedo: float = 0.6  # IR albedo assumed when none is given per pixel
+    depth_unit: float = 0.001  # 1 mm output step (uint16 millimetres) [AKDC]
+    lateral_sigma: float = 0.0  # optional Gaussian blur of the surface (lens and pixel footprint), px
+    edge_jump: float = 0.01  # a 3x3 neighbourhood spanning this much holds two surfaces, metres
+    mixed_invalid: float = 0.3  # share of the mixed pixels the depth engine invalidates [AKDC]
+    multipath: float = 0.5  # k: bias = k * max(z - blur(z), 0), concave folds read too far [AKDC], [BHA]
+    multipath_sigma: float = 8.0  # reach of the interreflection (blur sigma), px
+    multipath_max: float = 0.015  # above this concavity the engine flags multipath and invalidates, metres
+    signal_min: float = 0.01  # albedo*cos/z^2 where half the pixels drop: albedo 0.15 at 3.86 m [AKHW]
+    signal_sharpness: float = 4.0  # drop chance 1/(1 + (s/signal_min)^sharpness)
+    signal_max: float = 100.0  # saturation (only a mirror-like return close up)
+    min_z: float = 0.5  # NFOV unbinned operating range [AKHW]
+    max_z: float = 3.86
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# Per-sample jitter of the parameters (uniform in [lo, hi]; ints drawn inclusive), for
+# family_params(family, rng). Kept narrow around what the sources report; fixed hardware
+# constants (e.g. the Xtion's noise curve and 1/8 px step) are not jittered.
+JITTER = {
+    "structured_light": {
+        "lateral_sigma": (0.5, 0.9),
+        "edge_drop": (0.4, 0.8),
+        "holes": (2, 8),
+    },
+    "active_stereo": {
+        "baseline": (0.050, 0.055),  # D435 .. D415 [DS]
+        "subpixel": (0.05, 0.12),  # 0.08 typical, worse on poor texture [BKM], [AG]
+        "noise_corr": (1.0, 2.5),
+        "edge_radius": (1, 3),
+        "flying": (0.2, 0.5),
+        "hole_thresh": (2.3, 3.0),
+        "hole_gain": (0.3, 0.8),
+    },
+    "time_of_flight": {
+        "multipath": (0.2, 1.0),  # bias magnitude; the size in cloth folds is unverified
+        "multipath_sigma": (5.0, 12.0),
+        "multipath_max": (0.01, 0.03),
+        "mixed_invalid": (0.1, 0.6),
+        "signal_min": (0.005, 0.03),  # dropout threshold
+        "lateral_sigma": (0.0, 0.8),
+    },
+}
+
+_PARAMS = {"structured_light": SensorParams, "active_stereo": StereoParams, "time_of_flight": TofParams}
+
+
+def family_params(family: str, rng: np.random.Generator | None = None):
+    """The default parameters of ``family``; with ``rng``, each parameter in JITTER drawn uniformly in its range."""
+    if family not in _PARAMS:
+        raise ValueError(f"unknown sensor family {family!r}; one of {SENSOR_FAMILIES}")
+    p = _PARAMS[family]()
+    if rng is not None:
+        for name, (lo, hi) in JITTER[family].items():
+            if isinstance(lo, int) and isinstance(hi, int):
+                setattr(p, name, int(rng.integers(lo, hi + 1)))
+            else:
+                setattr(p, name, float(rng.uniform(lo, hi)))
+    return p
+
+
+def apply_family(family: str, depth: np.ndarray, fx: float, rng: np.random.Generator,
+                 albedo: np.ndarray | None = None, normals: np.ndarray | None = None,
+                 params=None) -> np.ndarray:
+    """Measured depth (float32 metres, 0 = no reading) from an ideal depth frame by the model of ``family``.
+
+    structured_light is ``apply_sensor`` unchanged (albedo and normals unused); active_stereo is
+    ``apply_stereo`` (normals unused: it estimates the incidence from the depth); time_of_flight is
+    ``apply_tof``. ``params`` defaults to ``family_params(family)``.
+    """
+    p = family_params(family) if params is None else params
+    if family == "structured_light":
+        return apply_sensor(depth, fx, rng, p)
+    if family == "active_stereo":
+        return apply_stereo(depth, fx, rng, p, albedo=albedo)
+    if family == "time_of_flight":
+        return apply_tof(depth, fx, rng, p, albedo=albedo, normals=normals)
+    raise ValueError(f"unknown sensor family {family!r}; one of {SENSOR_FAMILIES}")
+
+
+def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = None) -> np.ndarray:
+    """cos of the angle between the viewing ray and the surface normal, per pixel (float32, 0..1).
+
+    Pinhole geometry with the principal point at the frame centre (as ``render.Camera``).
+    ``normals``: None (estimated from the depth gradient; depth steps read as grazing), an (H, W)
+    array of cosines (used as is), or (H, W, 3) camera-frame normals (from ``Render.normal``, world
+    frame: ``n_world @ cam.rot.T``; the table's world normal is +z).
+    """
+    h, w = depth.shape
+    if normals is not None and normals.ndim == 2:
+        return np.clip(normals, 0.0, 1.0).astype(np.float32)
+    rx = ((np.arange(w, dtype=np.float32) - (w - 1) / 2) / fx)[None, :]
+    ry = ((np.arange(h, dtype=np.float32) - (h - 1) / 2) / fx)[:, None]
+    ray_n = np.sqrt(rx * rx + ry * ry + 1.0)
+    if normals is not None:
+        n = normals.astype(np.float32)
+        dot = np.abs(n[..., 0] * rx + n[..., 1] * ry + n[..., 2])
+        return np.clip(dot / (np.linalg.norm(n, axis=-1) * ray_n + 1e-12), 0.0, 1.0)
+    z = depth.astype(np.float32)
+    # P(u, v) = z r(u, v) with r = ((u-cx)/fx, (v-cy)/fx, 1); dP/du x dP/dv is parallel to
+    # (-z_u, -z_v, z_u rx + z_v ry + z/fx), whose dot with r is z/fx
+    zu = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    zv = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+    zf = z * np.float32(1.0 / fx)
+    t = zu * rx
+    t += zv * ry
+    t += zf
+    nn = cv2.magnitude(cv2.magnitude(zu, zv), t)
+    nn *= ray_n
+    nn += np.float32(1e-20)  # z = 0 gives 0, not 0/0
+    c = zf / nn
+    return np.minimum(c, 1.0, out=c)
+
+
+def _gauss_noise(shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """Spatially correlated unit-variance Gaussian noise: white noise blurred with ``sigma`` px."""
+    n = rng.standard_normal(shape, dtype=np.float32)
+    if sigma <= 0:
+        return n
+    ks = 2 * int(np.ceil(3 * sigma)) + 1
+    k = cv2.getGaussianKernel(ks, sigma, cv2.CV_64F).ravel()
+    # a separable filter scales the variance by (sum k^2)^2, so the std by sum k^2
+    return cv2.GaussianBlur(n, (ks, ks), sigma) * np.float32(1.0 / np.sum(k * k))
+
+
+def _near_far(z: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest and farthest valid depth in the (2r+1)^2 window of each pixel (invalid pixels ignored)."""
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    near = cv2.erode(np.where(valid, z, np.float32(np.inf)), k, borderType=cv2.BORDER_REPLICATE)
+    far = cv2.dilate(np.where(valid, z, np.float32(0)), k, borderType=cv2.BORDER_REPLICATE)
+    return near, far
+
+
+def _ideal(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    valid = np.isfinite(depth) & (depth > 0)
+    return np.where(valid, depth, 0.0).astype(np.float32), valid
+
+
+def _quantise(z: np.ndarray, unit: float) -> np.ndarray:
+    if unit <= 0:
+        return z
+    return (np.rint(z * np.float32(1.0 / unit)) * np.float32(unit)).astype(np.float32)
+
+
+def apply_stereo(depth: np.ndarray, fx: float, rng: np.random.Generator, p: StereoParams = StereoParams(),
+                 albedo: np.ndarray | None = None) -> np.ndarray:
+    """Active stereo (RealSense D4xx) measured depth: float32 metres, 0 = no reading.
+
+    Model: block matching fattens foreground objects by about half its window, part of the fattened
+    pixels reading between the two surfaces ("flying pixels", [RS4346]); the disparity error is
+    constant, RMS ``subpixel`` px, so sigma_z = z^2 s/(fx B) [BKM], [KES], and patchy (white noise
+    blurred over ``noise_corr`` px); speckle holes where a correlated random field exceeds a
+    threshold that falls with the return albedo*cos/z^2 (dark or grazing surfaces, [BKM]); the
+    right imager's occlusion shadow (baseline B, left of nearer objects) and the left band
+    u < B fx/z it does not overlap [DS]; range cut and 1 mm output unit [AG].
+    """
+    z0, valid = _ideal(depth)
+    h, w = z0.shape
+    cos = incidence_cos(z0, fx)
+    z = z0.copy()
+    # fattening: the matching window around a background pixel holds the (textured, nearer)
+    # foreground too and often locks onto it; some pixels settle between the two surfaces
+    if p.edge_radius > 0:
+        near, _ = _near_far(z0, valid, p.edge_radius)
+        fat = valid & (z0 > near + p.edge_jump)
+        idx = np.flatnonzero(fat)
+        u = rng.random(idx.size, dtype=np.float32)
+        fly = u < p.flying
+        a = np.where(fly, u / max(p.flying, 1e-9), 0.0).astype(np.float32)  # 0: the foreground value
+        zn, zb = near.ravel()[idx], z0.ravel()[idx]
+        z.ravel()[idx] = zn + a * (zb - zn)
+    # axial noise constant in disparity (d = fx B / z), patchy like the real error
+    fb = np.float32(fx * p.baseline)
+    n = _gauss_noise((h, w), p.noise_corr, rng)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disp = fb / z + np.float32(p.subpixel) * n
+        meas = np.where(valid & (disp > 0), fb / disp, 0.0).astype(np.float32)
+    # holes: blobs of a correlated field over a threshold that drops by hole_gain per e-fold of
+    # weaker return, so dark and grazing cloth loses more
+    rho = np.float32(p.albedo) if albedo is None else np.clip(albedo, 1e-3, None).astype(np.float32)
+    with np.errstate(divide="ignore"):
+        sig = rho * np.maximum(cos, 1e-3) / np.maximum(z0, 1e-3) ** 2
+    thr = p.hole_thresh + p.hole_gain * np.log(sig / p.signal_ref)
+    drop = ~valid | (_gauss_noise((h, w), p.hole_sigma, rng) > thr)
+    if p.shadow:
+        drop |= _right_occlusion(z0, valid, fb)
+    if p.left_band:
+        # a pixel u at depth z is seen by the right imager at u - B fx / z: off its frame if < 0
+        cols = np.arange(w, dtype=np.float32)[None, :]
+        with np.errstate(divide="ignore"):
+            drop |= cols < fb / np.where(valid, z0, np.inf)
+    meas = _quantise(meas, p.depth_unit)
+    drop |= (meas < p.min_z) | (meas > p.max_z)
+    meas[drop] = 0.0
+    return meas
+
+
+def _right_occlusion(z: np.ndarray, valid: np.ndarray, fb: float) -> np.ndarray:
+    """Pixels the right imager (at +x, baseline B; fb = fx B) cannot see: a nearer point to their right hides them.
+
+    A point at column u and depth z appears at u - fb/z in the right image; it is hidden when a point
+    further right lands at least half a pixel left of it (mirror image of ``projector_shadow``).
+    """
+    w = z.shape[1]
+    cols = np.arange(w, dtype=np.float32)[None, :]
+    with np.errstate(divide="ignore"):
+        ur = cols - fb / np.where(valid, z, np.float32(np.inf))
+    # minimum over the columns strictly to the right
+    right_min = np.minimum.accumulate(ur[:, ::-1], axis=1)[:, ::-1]
+    hidden = np.zeros(z.shape, bool)
+    hidden[:, :-1] = ur[:, :-1] > right_min[:, 1:] + 0.5
+    return hidden
+
+
+def _multipath_concavity(z: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    """max(z - blur(z), 0): how far a pixel lies behind its surroundings (a concave fold, the foot of a step).
+
+    Computed at 1/4 resolution (the blur is wide, so nothing is lost) and on an odd-reflected
+    border, so that planes give 0; invalid pixels are filled from their valid neighbours.
+    """
+    h, w = z.shape
+    f = 4
+    sw, sh = max(1, -(-w // f)), max(1, -(-h // f))
+    zs = cv2.resize(z, (sw, sh), interpolation=cv2.INTER_AREA)
+    if not valid.all():
+        vs = cv2.resize(valid.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
+        zs = np.where(vs > 0, zs / np.maximum(vs, 1e-6), 0.0).astype(np.float32)
+    s = sigma / f
+    r = int(np.ceil(3 * s))
+    pad = np.pad(zs, r, mode="reflect", reflect_type="odd") if min(sh, sw) > r else np.pad(zs, r, mode="edge")
+    blur = cv2.GaussianBlur(pad, (2 * r + 1, 2 * r + 1), s)[r:r + sh, r:r + sw]
+    c = np.maximum(zs - blur, 0.0)
+    return cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def tof_sigma(z: np.ndarray | float, p: TofParams = TofParams(), cos: np.ndarray | float = 1.0,
+              albedo: np.ndarray | float | None = None) -> np.ndarray:
+    """Axial noise sigma of the ToF model (metres): Fankhauser's curve [FAN] times sqrt(albedo_ref/albedo)."""
+    z = np.asarray(z, np.float32)
+    th = np.arccos(np.clip(np.asarray(cos, np.float32), 0.05, 1.0))  # capped at about 87 deg
+    s = p.sigma_a0 + p.sigma_a1 * z + p.sigma_a2 * z * z + p.sigma_angle * z ** 1.5 * (th / (np.pi / 2 - th)) ** 2
+    if albedo is not None:
+        s = s * np.sqrt(p.albedo_ref / np.clip(albedo, 1e-2, None))
+    return s.astype(np.float32)
+
+
+def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofParams = TofParams(),
+              albedo: np.ndarray | None = None, normals: np.ndarray | None = None) -> np.ndarray:
+    """Time-of-flight (Azure Kinect / Kinect v2) measured depth: float32 metres, 0 = no reading.
+
+    Model: optional lateral blur; mixed pixels where a 3x3 neighbourhood spans a depth step read a
+    blend of the two returns (between the surfaces), part of them invalidated [AKDC], [SAR];
+    multipath: light bouncing inside a concave fold arrives late, so z += k max(z - blur(z), 0),
+    and strong concavity is invalidated [AKDC], [BHA]; axial noise sigma = 1.5 - 0.5z + 0.3z^2 mm
+    (+ the incidence term) [FAN], times sqrt(albedo_ref/albedo) (shot noise, [AKDC]); dropouts where
+    the return albedo*cos/z^2 is weak (dark, grazing, far) or saturates [AKDC]; range cut [AKHW] and
+    1 mm output unit. No occlusion shadow: the illumination is nearly co-axial with the camera.
+    ``normals``: see ``incidence_cos``.
+    """
+    z0, valid = _ideal(depth)
+    h, w = z0.shape
+    cos = incidence_cos(z0, fx, normals)
+    z = cv2.GaussianBlur(z0, (0, 0), p.lateral_sigma) if p.lateral_sigma > 0 else z0.copy()
+    drop = ~valid
+    # mixed pixels: the pixel's footprint straddles the step; the phase is a blend of the two
+    # returns, so its own surface weighs 0.5..1 and the other side 0..0.5
+    near, far = _near_far(z0, valid, 1)
+    idx = np.flatnonzero(valid & (far - near > p.edge_jump))
+    if idx.size:
+        u = rng.random(idx.size, dtype=np.float32)
+        inv = u < p.mixed_invalid
+        wgt = 0.5 * (u - p.mixed_invalid) / max(1.0 - p.mixed_invalid, 1e-9)
+        zi, zn, zf = z0.ravel()[idx], near.ravel()[idx], far.ravel()[idx]
+        other = np.where(zi - zn < zf - zi, zf, zn)
+        z.ravel()[idx] = np.where(inv, zi, zi + wgt * (other - zi))
+        drop.ravel()[idx[inv]] = True
+    # multipath: interreflection inside concave folds (and at the foot of steps) adds path length
+    if p.multipath > 0:
+        c = _multipath_concavity(z0, valid, p.multipath_sigma)
+        z += np.float32(p.multipath) * c
+        drop |= c > p.multipath_max
+    # axial noise from the photon count: Fankhauser's curve, more on dark pixels
+    sd = tof_sigma(z0, p, cos, albedo)
+    z += rng.standard_normal((h, w), dtype=np.float32) * sd
+    # weak (or saturated) return: dark cloth, grazing folds and long range drop first
+    rho = np.float32(p.albedo) if albedo is None else np.clip(albedo, 1e-3, None).astype(np.float32)
+    sig = rho * cos / np.maximum(z0, 1e-3) ** 2
+    ratio = np.maximum(sig, 1e-9) / p.signal_min
+    pdrop = 1.0 / (1.0 + ratio ** p.signal_sharpness)
+    cand = np.flatnonzero(valid & (pdrop > 1e-4))
+    if cand.size:
+        drop.ravel()[cand[rng.random(cand.size) < pdrop.ravel()[cand]]] = True
+    drop |= sig > p.signal_max
+    meas = _quantise(np.where(valid, z, 0.0).astype(np.float32), p.depth_unit)
+    drop |= (meas < p.min_z) | (meas > p.max_z)
+    meas[drop] = 0.0
+    return meas
