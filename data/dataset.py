@@ -98,21 +98,17 @@ def table_plane_inverse(depth_m: np.ndarray, step: int = 8, hypotheses: int = 96
     inv = 1.0 / zk
     tol = 0.006 + 0.004 * zk ** 2  # metres: a plane's readings scatter by the sensor noise, which grows with z
     rng = np.random.default_rng(0)
-    best, best_count = None, -1
-    for _ in range(hypotheses):
-        pick = rng.choice(len(zk), 3, replace=False)
-        try:
-            coef = np.linalg.solve(a[pick], inv[pick])
-        except np.linalg.LinAlgError:
-            continue
-        pred = a @ coef
-        with np.errstate(divide="ignore"):
-            zp = np.where(pred > 0, 1.0 / pred, np.inf)
-        count = int(np.count_nonzero(np.abs(zp - zk) < tol))
-        if count > best_count:
-            best, best_count = coef, count
-    if best is None:
+    picks = rng.integers(0, len(zk), (hypotheses, 3))  # a repeated point gives det 0 and is dropped
+    mats = a[picks]  # (K, 3, 3)
+    ok = np.abs(np.linalg.det(mats)) > 1e-12
+    if not ok.any():
         return np.zeros((h, w), np.float32)
+    coefs = np.linalg.solve(mats[ok], inv[picks[ok]][..., None])[..., 0]  # (K, 3)
+    pred = a @ coefs.T  # (N, K) inverse depth of every reading under every hypothesis
+    with np.errstate(divide="ignore"):
+        zp = np.where(pred > 0, 1.0 / pred, np.inf)
+    counts = np.count_nonzero(np.abs(zp - zk[:, None]) < tol[:, None], axis=0)
+    best = coefs[int(np.argmax(counts))]  # the first of equals, as a loop would pick
     coef = best
     for _ in range(iters):
         pred = a @ coef

@@ -80,8 +80,13 @@ def draw_camera(w: WideParams, rng: np.random.Generator) -> tuple[Camera, dict]:
     roll = math.radians(float(rng.uniform(*w.roll_range_deg)))
     fx = float(rng.uniform(*w.fx_range))
     fy = fx * (1.0 + float(rng.normal(0, w.fy_ratio_sd)))
-    cam = Camera.looking_down(fx, fy, np.array([0.0, 0.0, height]), tilt * math.cos(direction),
-                              tilt * math.sin(direction), roll)
+    cam = Camera.looking_down(fx, fy, np.array([0.0, 0.0, height]), 0.0, 0.0, roll)
+    # tilt by exactly ``tilt`` about a horizontal camera axis at ``direction`` (two successive axis
+    # rotations would compose to another angle than the one recorded)
+    axis = np.array([math.cos(direction), math.sin(direction), 0.0])
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    r_tilt = np.eye(3) + math.sin(tilt) * k + (1 - math.cos(tilt)) * (k @ k)
+    cam.rot = r_tilt @ cam.rot
     cam.cx += float(rng.normal(0, w.principal_sd_px))
     cam.cy += float(rng.normal(0, w.principal_sd_px))
     rec = {"height": round(height, 6), "tilt_deg": round(math.degrees(tilt), 4),
@@ -125,10 +130,20 @@ def _second_cloth(params, cam: Camera, towel_xy: np.ndarray, towel_r: float, rng
     kind = str(rng.choice(["flat", "crumple"]))
     other = make_state(kind, length, width, 0.0, rng, max(0.01, length / 40.0))
     r2 = 0.5 * math.hypot(length, width)
-    for _ in range(30):
-        ang = float(rng.uniform(0, 2 * math.pi))
-        dist = towel_r + r2 + float(rng.uniform(0.02, 0.3))
-        xy = towel_xy + dist * np.array([math.cos(ang), math.sin(ang)])
+    for _ in range(40):
+        # aim its centre just outside a random side of the crop, so that part of it reaches in
+        side = int(rng.integers(0, 4))
+        t = float(rng.uniform(0, 1))
+        rows = (crop.top + t * crop.height, crop.top + t * crop.height, crop.top, crop.top + crop.height)
+        cols = (crop.left, crop.left + crop.width, crop.left + t * crop.width, crop.left + t * crop.width)
+        out = float(rng.uniform(0.1, 0.6)) * r2 * cam.fx / max(cam.centre[2], 0.1)
+        step = ((0, -out), (0, out), (-out, 0), (out, 0))[side]
+        try:
+            xy = table_point(cam, rows[side] + step[0], cols[side] + step[1])
+        except ValueError:
+            continue
+        if np.linalg.norm(xy - towel_xy) < towel_r + r2 + 0.02:
+            continue
         verts = place(other.verts, float(rng.uniform(0, 2 * math.pi)), (float(xy[0]), float(xy[1])))
         rc = cam.project(verts.reshape(-1, 3))
         inside = ((rc[:, 0] >= crop.top) & (rc[:, 0] < crop.top + crop.height)
@@ -192,6 +207,11 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
     rend = render_scene(cloth, cam, table, clutter, others)
     family = _choice(rng, w.sensor_mix)
     sensor = family_params(family, rng)
+    if family == "active_stereo":
+        # labs run a D4xx at 848x480 or 1280x720 with its temporal filter on, not raw at 640x480: a
+        # disparity RMS of 0.02-0.06 px at this frame's fx stands for that (0.032 px is the best raw
+        # figure [AG]); raw 640x480 at 2 m leaves no towel relief to learn from (depth-sensors.md)
+        sensor.subpixel = float(rng.uniform(0.02, 0.06))
     value = float(rng.uniform(*w.towel_value_range))
     towel_rgb = _low_sat_colour(rng, (0, 360), (0.0, 0.35), (value, value))
     table_rgb = _low_sat_colour(rng, (0, 360), (0.0, 0.35), (0.2, 0.9))
