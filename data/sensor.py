@@ -257,8 +257,9 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
     z = depth.astype(np.float32)
     # P(u, v) = z r(u, v) with r = ((u-cx)/fx, (v-cy)/fx, 1); dP/du x dP/dv is parallel to
     # (-z_u, -z_v, z_u rx + z_v ry + z/fx), whose dot with r is z/fx
-    zu = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
-    zv = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+    # the smaller of the one-sided differences: a pixel beside a depth step keeps its own surface's
+    # slope instead of reading the step as a grazing wall
+    zu, zv = _min_slope(z, 1), _min_slope(z, 0)
     zf = z * np.float32(1.0 / fx)
     t = zu * rx
     t += zv * ry
@@ -270,15 +271,26 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
     return np.minimum(c, 1.0, out=c)
 
 
+def _min_slope(z: np.ndarray, axis: int) -> np.ndarray:
+    """Per-pixel depth slope along ``axis`` (per px): the one-sided difference of smaller magnitude."""
+    d = np.diff(z, axis=axis)
+    zero = np.zeros((1, z.shape[1]) if axis == 0 else (z.shape[0], 1), z.dtype)
+    fwd = np.concatenate([d, zero], axis=axis)
+    bwd = np.concatenate([zero, d], axis=axis)
+    return np.where(np.abs(fwd) < np.abs(bwd), fwd, bwd)
+
+
 def _gauss_noise(shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> np.ndarray:
     """Spatially correlated unit-variance Gaussian noise: white noise blurred with ``sigma`` px."""
-    n = rng.standard_normal(shape, dtype=np.float32)
     if sigma <= 0:
-        return n
-    ks = 2 * int(np.ceil(3 * sigma)) + 1
-    k = cv2.getGaussianKernel(ks, sigma, cv2.CV_64F).ravel()
+        return rng.standard_normal(shape, dtype=np.float32)
+    r = int(np.ceil(3 * sigma))
+    k = cv2.getGaussianKernel(2 * r + 1, sigma, cv2.CV_64F).ravel()
+    # drawn with a margin and cropped: a reflected border would double the variance at the edges
+    n = rng.standard_normal((shape[0] + 2 * r, shape[1] + 2 * r), dtype=np.float32)
+    n = cv2.GaussianBlur(n, (2 * r + 1, 2 * r + 1), sigma)[r:r + shape[0], r:r + shape[1]]
     # a separable filter scales the variance by (sum k^2)^2, so the std by sum k^2
-    return cv2.GaussianBlur(n, (ks, ks), sigma) * np.float32(1.0 / np.sum(k * k))
+    return n * np.float32(1.0 / np.sum(k * k))
 
 
 def _near_far(z: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -395,7 +407,8 @@ def tof_sigma(z: np.ndarray | float, p: TofParams = TofParams(), cos: np.ndarray
               albedo: np.ndarray | float | None = None) -> np.ndarray:
     """Axial noise sigma of the ToF model (metres): Fankhauser's curve [FAN] times sqrt(albedo_ref/albedo)."""
     z = np.asarray(z, np.float32)
-    th = np.arccos(np.clip(np.asarray(cos, np.float32), 0.05, 1.0))  # capped at about 87 deg
+    # the angle term explodes towards 90 deg; cap it at 80 deg, about where the fit's data end
+    th = np.arccos(np.clip(np.asarray(cos, np.float32), np.cos(np.radians(80.0)), 1.0))
     s = p.sigma_a0 + p.sigma_a1 * z + p.sigma_a2 * z * z + p.sigma_angle * z ** 1.5 * (th / (np.pi / 2 - th)) ** 2
     if albedo is not None:
         s = s * np.sqrt(p.albedo_ref / np.clip(albedo, 1e-2, None))
