@@ -153,8 +153,8 @@ class TofParams:
     sigma_a1: float = -0.0005
     sigma_a2: float = 0.0003
     sigma_angle: float = 0.0001
-    albedo_ref: float = 1.0  # sigma scales as sqrt(albedo_ref/albedo): shot noise [AKDC]
-    albedo: float = 0.6  # IR albedo assumed when none is given per pixel
+    albedo_ref: float = 1.0  # with a per-pixel albedo, sigma scales as sqrt(albedo_ref/albedo): shot noise [AKDC]
+    albedo: float = 0.6  # IR albedo the dropout model assumes when none is given per pixel
     depth_unit: float = 0.001  # 1 mm output step (uint16 millimetres) [AKDC]
     lateral_sigma: float = 0.0  # optional Gaussian blur of the surface (lens and pixel footprint), px
     edge_jump: float = 0.01  # a 3x3 neighbourhood spanning this much holds two surfaces, metres
@@ -240,7 +240,8 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
     """cos of the angle between the viewing ray and the surface normal, per pixel (float32, 0..1).
 
     Pinhole geometry with the principal point at the frame centre (as ``render.Camera``).
-    ``normals``: None (estimated from the depth gradient; depth steps read as grazing), an (H, W)
+    ``normals``: None (estimated from the depth: the one-sided slope of smaller magnitude, so a
+    pixel beside a depth step keeps its own surface's slope), an (H, W)
     array of cosines (used as is), or (H, W, 3) camera-frame normals (from ``Render.normal``, world
     frame: ``n_world @ cam.rot.T``; the table's world normal is +z).
     """
@@ -255,11 +256,9 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
         dot = np.abs(n[..., 0] * rx + n[..., 1] * ry + n[..., 2])
         return np.clip(dot / (np.linalg.norm(n, axis=-1) * ray_n + 1e-12), 0.0, 1.0)
     z = depth.astype(np.float32)
+    zu, zv = _min_slope(z, 1), _min_slope(z, 0)
     # P(u, v) = z r(u, v) with r = ((u-cx)/fx, (v-cy)/fx, 1); dP/du x dP/dv is parallel to
     # (-z_u, -z_v, z_u rx + z_v ry + z/fx), whose dot with r is z/fx
-    # the smaller of the one-sided differences: a pixel beside a depth step keeps its own surface's
-    # slope instead of reading the step as a grazing wall
-    zu, zv = _min_slope(z, 1), _min_slope(z, 0)
     zf = z * np.float32(1.0 / fx)
     t = zu * rx
     t += zv * ry
@@ -385,20 +384,27 @@ def _right_occlusion(z: np.ndarray, valid: np.ndarray, fb: float) -> np.ndarray:
 def _multipath_concavity(z: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
     """max(z - blur(z), 0): how far a pixel lies behind its surroundings (a concave fold, the foot of a step).
 
-    Computed at 1/4 resolution (the blur is wide, so nothing is lost) and on an odd-reflected
-    border, so that planes give 0; invalid pixels are filled from their valid neighbours.
+    Computed at 1/4 resolution (the blur is wide, so little is lost) and on an odd-reflected
+    border, so that planes give 0 up to the frame's edge. With invalid pixels, the blur averages
+    the valid ones only (normalised convolution), so a hole does not read as a deep pit.
     """
     h, w = z.shape
     f = 4
     sw, sh = max(1, -(-w // f)), max(1, -(-h // f))
     zs = cv2.resize(z, (sw, sh), interpolation=cv2.INTER_AREA)
-    if not valid.all():
-        vs = cv2.resize(valid.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
-        zs = np.where(vs > 0, zs / np.maximum(vs, 1e-6), 0.0).astype(np.float32)
     s = sigma / f
     r = int(np.ceil(3 * s))
-    pad = np.pad(zs, r, mode="reflect", reflect_type="odd") if min(sh, sw) > r else np.pad(zs, r, mode="edge")
-    blur = cv2.GaussianBlur(pad, (2 * r + 1, 2 * r + 1), s)[r:r + sh, r:r + sw]
+    ks = (2 * r + 1, 2 * r + 1)
+    if valid.all():
+        pad = np.pad(zs, r, mode="reflect", reflect_type="odd") if min(sh, sw) > r else np.pad(zs, r, mode="edge")
+        blur = cv2.GaussianBlur(pad, ks, s)[r:r + sh, r:r + sw]
+    else:
+        vs = cv2.resize(valid.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
+        den = cv2.GaussianBlur(vs, ks, s)
+        blur = cv2.GaussianBlur(zs, ks, s) / np.maximum(den, 1e-6)  # zs is already z * valid
+        zs = zs / np.maximum(vs, 1e-6)
+        zs[vs == 0] = 0.0
+        blur[vs == 0] = 0.0
     c = np.maximum(zs - blur, 0.0)
     return cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR)
 
@@ -431,7 +437,11 @@ def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofPara
     z0, valid = _ideal(depth)
     h, w = z0.shape
     cos = incidence_cos(z0, fx, normals)
-    z = cv2.GaussianBlur(z0, (0, 0), p.lateral_sigma) if p.lateral_sigma > 0 else z0.copy()
+    z = z0.copy()
+    if p.lateral_sigma > 0:
+        z = cv2.GaussianBlur(z0, (0, 0), p.lateral_sigma)
+        if not valid.all():  # average the valid neighbours only
+            z /= np.maximum(cv2.GaussianBlur(valid.astype(np.float32), (0, 0), p.lateral_sigma), 1e-6)
     drop = ~valid
     # mixed pixels: the pixel's footprint straddles the step; the phase is a blend of the two
     # returns, so its own surface weighs 0.5..1 and the other side 0..0.5

@@ -224,6 +224,20 @@ def test_invalid_input_reads_nothing():
         assert (out[60:] > 0).mean() > 0.8, fam
 
 
+@pytest.mark.parametrize("lateral_sigma", [0.0, 0.8])
+def test_tof_input_holes_do_not_bias_their_surroundings(lateral_sigma):
+    d = np.full((H, W), 1.0)
+    d[:30] = np.nan
+    d[100:120, 100:140] = np.nan
+    out = apply_tof(d, FX, np.random.default_rng(13), TofParams(lateral_sigma=lateral_sigma))
+    ring = np.zeros((H, W), bool)
+    ring[30:40] = True
+    ring[92:128, 92:148] = True
+    ring[100:120, 100:140] = False
+    assert (out[ring] > 0).mean() > 0.99  # no multipath flag: a hole is not a pit
+    assert abs((out[ring] - 1.0).mean()) < 0.2e-3
+
+
 def test_family_params_jitter_within_ranges():
     for fam in SENSOR_FAMILIES:
         assert family_params(fam) == type(family_params(fam))()
