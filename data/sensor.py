@@ -272,11 +272,12 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
 
 def _min_slope(z: np.ndarray, axis: int) -> np.ndarray:
     """Per-pixel depth slope along ``axis`` (per px): the one-sided difference of smaller magnitude."""
-    d = np.diff(z, axis=axis)
-    zero = np.zeros((1, z.shape[1]) if axis == 0 else (z.shape[0], 1), z.dtype)
-    fwd = np.concatenate([d, zero], axis=axis)
-    bwd = np.concatenate([zero, d], axis=axis)
-    return np.where(np.abs(fwd) < np.abs(bwd), fwd, bwd)
+    zt = z if axis == 1 else z.T
+    d = zt[:, 1:] - zt[:, :-1]
+    ad = np.abs(d)
+    out = np.zeros_like(zt)  # the frame's edge has one side only: slope 0
+    out[:, 1:-1] = np.where(ad[:, 1:] < ad[:, :-1], d[:, 1:], d[:, :-1])
+    return out if axis == 1 else out.T
 
 
 def _gauss_noise(shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -301,8 +302,10 @@ def _near_far(z: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray
 
 
 def _ideal(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    valid = np.isfinite(depth) & (depth > 0)
-    return np.where(valid, depth, 0.0).astype(np.float32), valid
+    """The ideal depth as float32 with 0 where it has no surface (0, negative, inf, NaN), and that mask."""
+    d = depth.astype(np.float32, copy=False)
+    valid = (d > 0) & (d < np.inf)
+    return np.where(valid, d, np.float32(0)), valid
 
 
 def _quantise(z: np.ndarray, unit: float) -> np.ndarray:
@@ -346,7 +349,7 @@ def apply_stereo(depth: np.ndarray, fx: float, rng: np.random.Generator, p: Ster
         meas = np.where(valid & (disp > 0), fb / disp, 0.0).astype(np.float32)
     # holes: blobs of a correlated field over a threshold that drops by hole_gain per e-fold of
     # weaker return, so dark and grazing cloth loses more
-    rho = np.float32(p.albedo) if albedo is None else np.clip(albedo, 1e-3, None).astype(np.float32)
+    rho = np.float32(p.albedo) if albedo is None else np.clip(np.asarray(albedo, np.float32), 1e-3, None)
     with np.errstate(divide="ignore"):
         sig = rho * np.maximum(cos, 1e-3) / np.maximum(z0, 1e-3) ** 2
     thr = p.hole_thresh + p.hole_gain * np.log(sig / p.signal_ref)
@@ -413,12 +416,19 @@ def tof_sigma(z: np.ndarray | float, p: TofParams = TofParams(), cos: np.ndarray
               albedo: np.ndarray | float | None = None) -> np.ndarray:
     """Axial noise sigma of the ToF model (metres): Fankhauser's curve [FAN] times sqrt(albedo_ref/albedo)."""
     z = np.asarray(z, np.float32)
-    # the angle term explodes towards 90 deg; cap it at 80 deg, about where the fit's data end
-    th = np.arccos(np.clip(np.asarray(cos, np.float32), np.cos(np.radians(80.0)), 1.0))
-    s = p.sigma_a0 + p.sigma_a1 * z + p.sigma_a2 * z * z + p.sigma_angle * z ** 1.5 * (th / (np.pi / 2 - th)) ** 2
+    s = p.sigma_a0 + z * (p.sigma_a1 + p.sigma_a2 * z)
+    cos = np.broadcast_to(np.asarray(cos, np.float32), z.shape)
+    # the angle term is under 2 um below 10 deg, so it is evaluated on the tilted pixels only;
+    # it explodes towards 90 deg: capped at 80 deg, about where the fit's data end
+    tilted = cos < np.float32(np.cos(np.radians(10.0)))
+    if tilted.any():
+        th = np.arccos(np.maximum(cos[tilted], np.float32(np.cos(np.radians(80.0)))))
+        zt = z[tilted] if z.ndim else z
+        s = np.array(s, np.float32)
+        s[tilted] += p.sigma_angle * zt * np.sqrt(zt) * (th / (np.float32(np.pi / 2) - th)) ** 2
     if albedo is not None:
-        s = s * np.sqrt(p.albedo_ref / np.clip(albedo, 1e-2, None))
-    return s.astype(np.float32)
+        s = s * np.sqrt(p.albedo_ref / np.clip(np.asarray(albedo, np.float32), 1e-2, None))
+    return np.asarray(s, np.float32)
 
 
 def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofParams = TofParams(),
@@ -464,13 +474,14 @@ def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofPara
     sd = tof_sigma(z0, p, cos, albedo)
     z += rng.standard_normal((h, w), dtype=np.float32) * sd
     # weak (or saturated) return: dark cloth, grazing folds and long range drop first
-    rho = np.float32(p.albedo) if albedo is None else np.clip(albedo, 1e-3, None).astype(np.float32)
-    sig = rho * cos / np.maximum(z0, 1e-3) ** 2
-    ratio = np.maximum(sig, 1e-9) / p.signal_min
-    pdrop = 1.0 / (1.0 + ratio ** p.signal_sharpness)
-    cand = np.flatnonzero(valid & (pdrop > 1e-4))
+    rho = np.float32(p.albedo) if albedo is None else np.clip(np.asarray(albedo, np.float32), 1e-3, None)
+    sig = rho * cos / np.maximum(z0, np.float32(1e-3)) ** 2
+    # drop chance 1/(1 + (s/s_min)^k), drawn only where it exceeds 1e-4
+    cand = np.flatnonzero(valid & (sig < p.signal_min * 1e4 ** (1.0 / p.signal_sharpness)))
     if cand.size:
-        drop.ravel()[cand[rng.random(cand.size) < pdrop.ravel()[cand]]] = True
+        ratio = np.maximum(sig.ravel()[cand], 1e-9) / p.signal_min
+        pdrop = 1.0 / (1.0 + ratio ** p.signal_sharpness)
+        drop.ravel()[cand[rng.random(cand.size) < pdrop]] = True
     drop |= sig > p.signal_max
     meas = _quantise(np.where(valid, z, 0.0).astype(np.float32), p.depth_unit)
     drop |= (meas < p.min_z) | (meas > p.max_z)

@@ -19,6 +19,7 @@ from data.sensor import (
     apply_tof,
     axial_sigma,
     family_params,
+    incidence_cos,
     tof_sigma,
 )
 
@@ -236,6 +237,18 @@ def test_tof_input_holes_do_not_bias_their_surroundings(lateral_sigma):
     ring[100:120, 100:140] = False
     assert (out[ring] > 0).mean() > 0.99  # no multipath flag: a hole is not a pit
     assert abs((out[ring] - 1.0).mean()) < 0.2e-3
+
+
+def test_incidence_from_depth_matches_the_normals():
+    n = np.array([np.sin(np.radians(40)), 0.2, np.cos(np.radians(40))])
+    n /= np.linalg.norm(n)
+    v, u = np.mgrid[0:H, 0:W]
+    r = np.stack([(u - (W - 1) / 2) / FX, (v - (H - 1) / 2) / FX, np.ones((H, W))], -1)
+    depth = 1.0 / (r @ n)  # the plane n . P = 1 m
+    from_normals = incidence_cos(depth, FX, np.broadcast_to(n, (H, W, 3)))
+    truth = np.abs(r @ n) / np.linalg.norm(r, axis=-1)
+    assert np.abs(from_normals - truth).max() < 1e-5
+    assert np.abs(incidence_cos(depth, FX) - truth)[1:-1, 1:-1].max() < 2e-3
 
 
 def test_family_params_jitter_within_ranges():
