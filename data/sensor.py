@@ -281,16 +281,24 @@ def _min_slope(z: np.ndarray, axis: int) -> np.ndarray:
 
 
 def _gauss_noise(shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """Spatially correlated unit-variance Gaussian noise: white noise blurred with ``sigma`` px."""
+    """Spatially correlated, zero-mean, unit-variance noise: white noise blurred with ``sigma`` px.
+
+    The white noise is uniform (a quarter of the cost of normal draws); the blur sums about
+    4 pi sigma^2 of them, so the field is near Gaussian: the variance is exact, the tails lighter
+    (measured: 5 % fewer values beyond 2.6 at sigma 2, 9 % at 1.5, 26 % at 1; the hole
+    threshold is a tuning figure either way).
+    """
     if sigma <= 0:
         return rng.standard_normal(shape, dtype=np.float32)
     r = int(np.ceil(3 * sigma))
     k = cv2.getGaussianKernel(2 * r + 1, sigma, cv2.CV_64F).ravel()
     # drawn with a margin and cropped: a reflected border would double the variance at the edges
-    n = rng.standard_normal((shape[0] + 2 * r, shape[1] + 2 * r), dtype=np.float32)
+    n = rng.random((shape[0] + 2 * r, shape[1] + 2 * r), dtype=np.float32)
     n = cv2.GaussianBlur(n, (2 * r + 1, 2 * r + 1), sigma)[r:r + shape[0], r:r + shape[1]]
-    # a separable filter scales the variance by (sum k^2)^2, so the std by sum k^2
-    return n * np.float32(1.0 / np.sum(k * k))
+    # uniform [0, 1): mean 1/2, std 1/sqrt(12); a separable filter scales the std by sum k^2
+    n -= np.float32(0.5)
+    n *= np.float32(np.sqrt(12.0) / np.sum(k * k))
+    return n
 
 
 def _near_far(z: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
