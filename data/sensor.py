@@ -227,6 +227,8 @@ def apply_family(family: str, depth: np.ndarray, fx: float, rng: np.random.Gener
     ``apply_tof``. ``params`` defaults to ``family_params(family)``.
     """
     p = family_params(family) if params is None else params
+    if family in _PARAMS and not isinstance(p, _PARAMS[family]):
+        raise TypeError(f"{family} takes {_PARAMS[family].__name__}, not {type(p).__name__}")
     if family == "structured_light":
         return apply_sensor(depth, fx, rng, p)
     if family == "active_stereo":

@@ -265,3 +265,5 @@ def test_family_params_jitter_within_ranges():
         family_params("lidar")
     with pytest.raises(ValueError):
         apply_family("lidar", np.ones((4, 4)), FX, np.random.default_rng(0))
+    with pytest.raises(TypeError):
+        apply_family("time_of_flight", np.ones((4, 4)), FX, np.random.default_rng(0), params=StereoParams())
