@@ -153,8 +153,8 @@ class TofParams:
     sigma_a1: float = -0.0005
     sigma_a2: float = 0.0003
     sigma_angle: float = 0.0001
-    albedo_ref: float = 1.0  # sigma scales as sqrt(albedo_ref/albedo): shot noise [AKDC]
-    albedo: float = 0.6  # IR albedo assumed when none is given per pixel
+    albedo_ref: float = 1.0  # with a per-pixel albedo, sigma scales as sqrt(albedo_ref/albedo): shot noise [AKDC]
+    albedo: float = 0.6  # IR albedo the dropout model assumes when none is given per pixel
     depth_unit: float = 0.001  # 1 mm output step (uint16 millimetres) [AKDC]
     lateral_sigma: float = 0.0  # optional Gaussian blur of the surface (lens and pixel footprint), px
     edge_jump: float = 0.01  # a 3x3 neighbourhood spanning this much holds two surfaces, metres
@@ -227,6 +227,8 @@ def apply_family(family: str, depth: np.ndarray, fx: float, rng: np.random.Gener
     ``apply_tof``. ``params`` defaults to ``family_params(family)``.
     """
     p = family_params(family) if params is None else params
+    if family in _PARAMS and not isinstance(p, _PARAMS[family]):
+        raise TypeError(f"{family} takes {_PARAMS[family].__name__}, not {type(p).__name__}")
     if family == "structured_light":
         return apply_sensor(depth, fx, rng, p)
     if family == "active_stereo":
@@ -240,7 +242,8 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
     """cos of the angle between the viewing ray and the surface normal, per pixel (float32, 0..1).
 
     Pinhole geometry with the principal point at the frame centre (as ``render.Camera``).
-    ``normals``: None (estimated from the depth gradient; depth steps read as grazing), an (H, W)
+    ``normals``: None (estimated from the depth: the one-sided slope of smaller magnitude, so a
+    pixel beside a depth step keeps its own surface's slope), an (H, W)
     array of cosines (used as is), or (H, W, 3) camera-frame normals (from ``Render.normal``, world
     frame: ``n_world @ cam.rot.T``; the table's world normal is +z).
     """
@@ -255,10 +258,9 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
         dot = np.abs(n[..., 0] * rx + n[..., 1] * ry + n[..., 2])
         return np.clip(dot / (np.linalg.norm(n, axis=-1) * ray_n + 1e-12), 0.0, 1.0)
     z = depth.astype(np.float32)
+    zu, zv = _min_slope(z, 1), _min_slope(z, 0)
     # P(u, v) = z r(u, v) with r = ((u-cx)/fx, (v-cy)/fx, 1); dP/du x dP/dv is parallel to
     # (-z_u, -z_v, z_u rx + z_v ry + z/fx), whose dot with r is z/fx
-    zu = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
-    zv = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
     zf = z * np.float32(1.0 / fx)
     t = zu * rx
     t += zv * ry
@@ -270,15 +272,35 @@ def incidence_cos(depth: np.ndarray, fx: float, normals: np.ndarray | None = Non
     return np.minimum(c, 1.0, out=c)
 
 
+def _min_slope(z: np.ndarray, axis: int) -> np.ndarray:
+    """Per-pixel depth slope along ``axis`` (per px): the one-sided difference of smaller magnitude."""
+    zt = z if axis == 1 else z.T
+    d = zt[:, 1:] - zt[:, :-1]
+    ad = np.abs(d)
+    out = np.zeros_like(zt)  # the frame's edge has one side only: slope 0
+    out[:, 1:-1] = np.where(ad[:, 1:] < ad[:, :-1], d[:, 1:], d[:, :-1])
+    return out if axis == 1 else out.T
+
+
 def _gauss_noise(shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """Spatially correlated unit-variance Gaussian noise: white noise blurred with ``sigma`` px."""
-    n = rng.standard_normal(shape, dtype=np.float32)
+    """Spatially correlated, zero-mean, unit-variance noise: white noise blurred with ``sigma`` px.
+
+    The white noise is uniform (a quarter of the cost of normal draws); the blur sums about
+    4 pi sigma^2 of them, so the field is near Gaussian: the variance is exact, the tails lighter
+    (measured: 5 % fewer values beyond 2.6 at sigma 2, 9 % at 1.5, 26 % at 1; the hole
+    threshold is a tuning figure either way).
+    """
     if sigma <= 0:
-        return n
-    ks = 2 * int(np.ceil(3 * sigma)) + 1
-    k = cv2.getGaussianKernel(ks, sigma, cv2.CV_64F).ravel()
-    # a separable filter scales the variance by (sum k^2)^2, so the std by sum k^2
-    return cv2.GaussianBlur(n, (ks, ks), sigma) * np.float32(1.0 / np.sum(k * k))
+        return rng.standard_normal(shape, dtype=np.float32)
+    r = int(np.ceil(3 * sigma))
+    k = cv2.getGaussianKernel(2 * r + 1, sigma, cv2.CV_64F).ravel()
+    # drawn with a margin and cropped: a reflected border would double the variance at the edges
+    n = rng.random((shape[0] + 2 * r, shape[1] + 2 * r), dtype=np.float32)
+    n = cv2.GaussianBlur(n, (2 * r + 1, 2 * r + 1), sigma)[r:r + shape[0], r:r + shape[1]]
+    # uniform [0, 1): mean 1/2, std 1/sqrt(12); a separable filter scales the std by sum k^2
+    n -= np.float32(0.5)
+    n *= np.float32(np.sqrt(12.0) / np.sum(k * k))
+    return n
 
 
 def _near_far(z: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -290,8 +312,10 @@ def _near_far(z: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray
 
 
 def _ideal(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    valid = np.isfinite(depth) & (depth > 0)
-    return np.where(valid, depth, 0.0).astype(np.float32), valid
+    """The ideal depth as float32 with 0 where it has no surface (0, negative, inf, NaN), and that mask."""
+    d = depth.astype(np.float32, copy=False)
+    valid = (d > 0) & (d < np.inf)
+    return np.where(valid, d, np.float32(0)), valid
 
 
 def _quantise(z: np.ndarray, unit: float) -> np.ndarray:
@@ -335,7 +359,7 @@ def apply_stereo(depth: np.ndarray, fx: float, rng: np.random.Generator, p: Ster
         meas = np.where(valid & (disp > 0), fb / disp, 0.0).astype(np.float32)
     # holes: blobs of a correlated field over a threshold that drops by hole_gain per e-fold of
     # weaker return, so dark and grazing cloth loses more
-    rho = np.float32(p.albedo) if albedo is None else np.clip(albedo, 1e-3, None).astype(np.float32)
+    rho = np.float32(p.albedo) if albedo is None else np.clip(np.asarray(albedo, np.float32), 1e-3, None)
     with np.errstate(divide="ignore"):
         sig = rho * np.maximum(cos, 1e-3) / np.maximum(z0, 1e-3) ** 2
     thr = p.hole_thresh + p.hole_gain * np.log(sig / p.signal_ref)
@@ -373,20 +397,27 @@ def _right_occlusion(z: np.ndarray, valid: np.ndarray, fb: float) -> np.ndarray:
 def _multipath_concavity(z: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
     """max(z - blur(z), 0): how far a pixel lies behind its surroundings (a concave fold, the foot of a step).
 
-    Computed at 1/4 resolution (the blur is wide, so nothing is lost) and on an odd-reflected
-    border, so that planes give 0; invalid pixels are filled from their valid neighbours.
+    Computed at 1/4 resolution (the blur is wide, so little is lost) and on an odd-reflected
+    border, so that planes give 0 up to the frame's edge. With invalid pixels, the blur averages
+    the valid ones only (normalised convolution), so a hole does not read as a deep pit.
     """
     h, w = z.shape
     f = 4
     sw, sh = max(1, -(-w // f)), max(1, -(-h // f))
     zs = cv2.resize(z, (sw, sh), interpolation=cv2.INTER_AREA)
-    if not valid.all():
-        vs = cv2.resize(valid.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
-        zs = np.where(vs > 0, zs / np.maximum(vs, 1e-6), 0.0).astype(np.float32)
     s = sigma / f
     r = int(np.ceil(3 * s))
-    pad = np.pad(zs, r, mode="reflect", reflect_type="odd") if min(sh, sw) > r else np.pad(zs, r, mode="edge")
-    blur = cv2.GaussianBlur(pad, (2 * r + 1, 2 * r + 1), s)[r:r + sh, r:r + sw]
+    ks = (2 * r + 1, 2 * r + 1)
+    if valid.all():
+        pad = np.pad(zs, r, mode="reflect", reflect_type="odd") if min(sh, sw) > r else np.pad(zs, r, mode="edge")
+        blur = cv2.GaussianBlur(pad, ks, s)[r:r + sh, r:r + sw]
+    else:
+        vs = cv2.resize(valid.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
+        den = cv2.GaussianBlur(vs, ks, s)
+        blur = cv2.GaussianBlur(zs, ks, s) / np.maximum(den, 1e-6)  # zs is already z * valid
+        zs = zs / np.maximum(vs, 1e-6)
+        zs[vs == 0] = 0.0
+        blur[vs == 0] = 0.0
     c = np.maximum(zs - blur, 0.0)
     return cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR)
 
@@ -395,11 +426,19 @@ def tof_sigma(z: np.ndarray | float, p: TofParams = TofParams(), cos: np.ndarray
               albedo: np.ndarray | float | None = None) -> np.ndarray:
     """Axial noise sigma of the ToF model (metres): Fankhauser's curve [FAN] times sqrt(albedo_ref/albedo)."""
     z = np.asarray(z, np.float32)
-    th = np.arccos(np.clip(np.asarray(cos, np.float32), 0.05, 1.0))  # capped at about 87 deg
-    s = p.sigma_a0 + p.sigma_a1 * z + p.sigma_a2 * z * z + p.sigma_angle * z ** 1.5 * (th / (np.pi / 2 - th)) ** 2
+    s = p.sigma_a0 + z * (p.sigma_a1 + p.sigma_a2 * z)
+    cos = np.broadcast_to(np.asarray(cos, np.float32), z.shape)
+    # the angle term is under 2 um below 10 deg, so it is evaluated on the tilted pixels only;
+    # it explodes towards 90 deg: capped at 80 deg, about where the fit's data end
+    tilted = cos < np.float32(np.cos(np.radians(10.0)))
+    if tilted.any():
+        th = np.arccos(np.maximum(cos[tilted], np.float32(np.cos(np.radians(80.0)))))
+        zt = z[tilted] if z.ndim else z
+        s = np.array(s, np.float32)
+        s[tilted] += p.sigma_angle * zt * np.sqrt(zt) * (th / (np.float32(np.pi / 2) - th)) ** 2
     if albedo is not None:
-        s = s * np.sqrt(p.albedo_ref / np.clip(albedo, 1e-2, None))
-    return s.astype(np.float32)
+        s = s * np.sqrt(p.albedo_ref / np.clip(np.asarray(albedo, np.float32), 1e-2, None))
+    return np.asarray(s, np.float32)
 
 
 def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofParams = TofParams(),
@@ -418,7 +457,11 @@ def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofPara
     z0, valid = _ideal(depth)
     h, w = z0.shape
     cos = incidence_cos(z0, fx, normals)
-    z = cv2.GaussianBlur(z0, (0, 0), p.lateral_sigma) if p.lateral_sigma > 0 else z0.copy()
+    z = z0.copy()
+    if p.lateral_sigma > 0:
+        z = cv2.GaussianBlur(z0, (0, 0), p.lateral_sigma)
+        if not valid.all():  # average the valid neighbours only
+            z /= np.maximum(cv2.GaussianBlur(valid.astype(np.float32), (0, 0), p.lateral_sigma), 1e-6)
     drop = ~valid
     # mixed pixels: the pixel's footprint straddles the step; the phase is a blend of the two
     # returns, so its own surface weighs 0.5..1 and the other side 0..0.5
@@ -441,13 +484,14 @@ def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofPara
     sd = tof_sigma(z0, p, cos, albedo)
     z += rng.standard_normal((h, w), dtype=np.float32) * sd
     # weak (or saturated) return: dark cloth, grazing folds and long range drop first
-    rho = np.float32(p.albedo) if albedo is None else np.clip(albedo, 1e-3, None).astype(np.float32)
-    sig = rho * cos / np.maximum(z0, 1e-3) ** 2
-    ratio = np.maximum(sig, 1e-9) / p.signal_min
-    pdrop = 1.0 / (1.0 + ratio ** p.signal_sharpness)
-    cand = np.flatnonzero(valid & (pdrop > 1e-4))
+    rho = np.float32(p.albedo) if albedo is None else np.clip(np.asarray(albedo, np.float32), 1e-3, None)
+    sig = rho * cos / np.maximum(z0, np.float32(1e-3)) ** 2
+    # drop chance 1/(1 + (s/s_min)^k), drawn only where it exceeds 1e-4
+    cand = np.flatnonzero(valid & (sig < p.signal_min * 1e4 ** (1.0 / p.signal_sharpness)))
     if cand.size:
-        drop.ravel()[cand[rng.random(cand.size) < pdrop.ravel()[cand]]] = True
+        ratio = np.maximum(sig.ravel()[cand], 1e-9) / p.signal_min
+        pdrop = 1.0 / (1.0 + ratio ** p.signal_sharpness)
+        drop.ravel()[cand[rng.random(cand.size) < pdrop]] = True
     drop |= sig > p.signal_max
     meas = _quantise(np.where(valid, z, 0.0).astype(np.float32), p.depth_unit)
     drop |= (meas < p.min_z) | (meas > p.max_z)
