@@ -6,13 +6,17 @@ import sys
 
 from data.format import DatasetError
 from utils.checkpoint import CheckpointError
-from utils.config import parse_config
+from utils.config import ConfigError, parse_config
 
 EXIT_BAD_INPUT = 2
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, given = parse_config(argv)
+    try:
+        cfg, given = parse_config(argv)
+    except ConfigError as e:  # an unknown, abbreviated, malformed or out-of-range flag
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         if cfg.train:
             from utils.train import fit
@@ -25,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     except (DatasetError, CheckpointError, FloatingPointError, RuntimeError, OSError, ValueError) as e:
         if cfg.debug:
             raise
-        if isinstance(e, (RuntimeError, ValueError)) and not _is_user_error(e):
+        if isinstance(e, (RuntimeError, ValueError)) and not isinstance(e, ConfigError) and not _is_user_error(e):
             raise
         print(f"error: {one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT

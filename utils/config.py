@@ -8,9 +8,10 @@ rebuilds its model and preprocessing.
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import asdict, dataclass, fields
 
-from data.format import CANVAS, DEFAULT_CROP
+from data.format import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
 
 MODEL_KEYS = ("channels", "depth", "stacks", "blocks", "features", "joints")
 DATA_KEYS = ("crop", "input_size", "sigma", "channels", "depth", "depth_norm")
@@ -62,7 +63,7 @@ class Config:
     peak_threshold: float = 0.1
     match_px: float = 8.0
     f1_px: float = 20.0
-    threshold: float = 0.5
+    threshold: float = 0.0
     # runtime
     device: str = "auto"
     precision: str = "auto"
@@ -136,7 +137,9 @@ HELP = {
     "match_px": "a peak within this many cropped-frame pixels of a visible corner is a true positive",
     "f1_px": "radius, cropped-frame pixels, of the F1 line's one-to-one peak-corner matching (the ViCoS "
              "benchmark uses 20 px)",
-    "threshold": "F1 line: a peak counts when its heatmap value reaches this (absolute; targets peak at 1.0)",
+    "threshold": "F1 line: 0 reports the best of the score thresholds 0.01..0.99 (the ViCoS benchmark's "
+                 "protocol) and the one it chose; a value in (0, 1) fixes it: a peak counts when its heatmap "
+                 "value exceeds it (absolute; targets peak at 1.0)",
     "device": "auto (CUDA when present), cpu or cuda",
     "precision": "auto, fp32, bf16 or fp16 (autocast; bf16 uses channels_last on CPU)",
     "debug": "show full tracebacks",
@@ -151,11 +154,26 @@ CHOICES = {
 }
 
 
+class ConfigError(ValueError):
+    """A flag is unknown, malformed or out of range; the message is one line and names the flag."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An argparse parser that takes no abbreviated flags and raises :class:`ConfigError` instead of
+    printing its usage and exiting: the caller prints the one line and exits 2."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str):
+        raise ConfigError(" ".join(str(message).split()))
+
+
 def build_parser(description: str = "Corner detection of deformable fabric (stacked hourglass)"
                  ) -> argparse.ArgumentParser:
     """Parser with one flag per :class:`Config` field."""
-    p = argparse.ArgumentParser(description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in fields(Config):
         default = f.default
         kw: dict = {"default": default, "help": HELP.get(f.name, f.name)}
@@ -175,12 +193,102 @@ def build_parser(description: str = "Corner detection of deformable fabric (stac
 
 
 def parse_config(argv: list[str] | None = None) -> tuple[Config, set[str]]:
-    """Parse flags; also return the names the user set explicitly."""
+    """Parse and check flags; also return the names the user set explicitly.
+
+    Raises :class:`ConfigError` (one line naming the flag) for an unknown or abbreviated flag,
+    a malformed value or one out of range.
+    """
     parser = build_parser()
     ns = parser.parse_args(argv)
-    given = {a.split("=")[0][2:] for a in (argv if argv is not None else __import__("sys").argv[1:])
-             if a.startswith("--")}
-    return Config(**vars(ns)), given
+    # what was given is what a parse without defaults finds: the parser itself decides, so
+    # `--flag=value`, a bare boolean flag and a value that starts with "--" are all counted right
+    bare = build_parser()
+    for a in bare._actions:
+        a.default = argparse.SUPPRESS
+    given = set(vars(bare.parse_args(argv)))
+    cfg = Config(**vars(ns))
+    validate_config(cfg)
+    return cfg, given
+
+
+def _fits_frame(crop: CropBox | None) -> bool:
+    return crop is None or (crop.top + crop.height <= FRAME_SHAPE[0] and crop.left + crop.width <= FRAME_SHAPE[1])
+
+
+_TYPE_WORDS = {bool: "True or False", int: "an integer", float: "a number", str: "a string"}
+
+
+def _has_type(v, kind: type) -> bool:
+    """``v`` fits a field whose default is of type ``kind`` (bool is not a number; an int is a float)."""
+    if kind is bool or isinstance(v, bool):
+        return kind is bool and isinstance(v, bool)
+    if kind is float:
+        return isinstance(v, (int, float))
+    return isinstance(v, kind)
+
+
+def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
+    """Refuse a value the run cannot use, before any work is done: one line naming the flag.
+
+    ``origin`` names where a value came from when not from the command line (e.g. a checkpoint).
+    Training-only rules (BatchNorm's 1x1 level) apply when ``cfg.train``.
+    """
+
+    def bad(k: str, what: str) -> ConfigError:
+        where = f" ({origin[k]})" if origin and k in origin else ""
+        return ConfigError(f"--{k} {getattr(cfg, k)}{where}: {what}")
+
+    for f in fields(Config):
+        v = getattr(cfg, f.name)
+        kind = type(f.default)
+        if not _has_type(v, kind):
+            raise bad(f.name, f"expected {_TYPE_WORDS[kind]}")
+        if kind is float and not math.isfinite(v):
+            raise bad(f.name, "must be a finite number")
+        if f.name in CHOICES and v not in CHOICES[f.name]:
+            raise bad(f.name, f"must be one of {', '.join(CHOICES[f.name])}")
+    positive_ints = {"input_size": 64, "stacks": 1, "blocks": 1, "joints": 1, "batch_size": 1, "num_epochs": 1,
+                     "lr_step": 1}
+    for k, low in positive_ints.items():
+        if getattr(cfg, k) < low:
+            extra = ": the hourglass pools the input 64 times" if k == "input_size" else ""
+            raise bad(k, f"must be at least {low}{extra}")
+    for k in ("workers", "max_samples", "seed"):
+        if getattr(cfg, k) < 0:
+            raise bad(k, "must be 0 or more")
+    if cfg.features < 8 or cfg.features % 2:
+        raise bad("features", "must be an even number of at least 8 (each residual block halves it)")
+    for k in ("lr", "min_distance", "match_px", "f1_px"):
+        if getattr(cfg, k) <= 0:
+            raise bad(k, "must be greater than 0")
+    if not 0 < cfg.lr_gamma <= 1:
+        raise bad("lr_gamma", "must be in (0, 1]: the learning rate is multiplied by it at each step")
+    if cfg.sigma <= 0:
+        raise bad("sigma", "must be greater than 0 (the std of the target gaussians: 0 makes them NaN, "
+                           "a negative value all zero)")
+    in_px = cfg.sigma * cfg.input_size / CANVAS
+    if cfg.train and in_px < 0.5:  # in evaluation the targets only give the loss
+        raise bad("sigma", f"is {in_px:.3g} pixels of the {cfg.input_size}-pixel network input, under half a pixel: "
+                           f"the targets could miss the corners; use --sigma >= {0.5 * CANVAS / cfg.input_size:.3g} "
+                           f"or a larger --input_size")
+    if not 0 <= cfg.rotate <= 180:
+        raise bad("rotate", "must be in [0, 180] degrees")
+    if not 0 < cfg.peak_threshold <= 1:
+        raise bad("peak_threshold", "must be in (0, 1]: a fraction of the heatmap's maximum")
+    if not 0 <= cfg.threshold < 1:
+        raise bad("threshold", "must be 0 (the best of 0.01..0.99) or in (0, 1)")
+    try:
+        crop = CropBox.parse(cfg.crop)
+    except ValueError as e:
+        raise ConfigError(str(e) + (f" ({origin['crop']})" if origin and "crop" in origin else "")) from e
+    if not _fits_frame(crop):
+        raise bad("crop", f"does not fit in a {FRAME_SHAPE[0]}x{FRAME_SHAPE[1]} frame (top+height <= "
+                          f"{FRAME_SHAPE[0]}, left+width <= {FRAME_SHAPE[1]}); 'none' keeps images as they are")
+    if cfg.train and cfg.batch_size == 1 and cfg.input_size < 128:
+        raise ConfigError(f"--input_size {cfg.input_size} with --batch_size 1"
+                          f"{' (' + origin['batch_size'] + ')' if origin and 'batch_size' in origin else ''} leaves "
+                          f"the innermost hourglass level at 1x1, which BatchNorm cannot train on; use --input_size "
+                          f">= 128 or --batch_size >= 2")
 
 
 def flags_markdown() -> str:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from data.format import atomic_write_bytes
 from data.transforms import letterbox_geometry, trim_excess
-from utils.config import Config
+from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
 from utils.engine import EvalSettings, evaluate
 from utils.metrics import f1_at, format_f1_line, format_report_line
 from utils.runtime import memory_format, pick_device, resolve_precision
@@ -58,6 +58,7 @@ def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> 
     if not cfg.ckpt:
         raise SystemExit("error: --train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)")
     model, _ = load_for_inference(cfg.ckpt, cfg, given)
+    validate_config(cfg, {k: f"from {cfg.ckpt}" for k in (*MODEL_KEYS, *DATA_KEYS) if k not in given})
     device = pick_device(cfg.device)
     precision = resolve_precision(cfg.precision, device)
     mem = memory_format(precision, device)
@@ -73,7 +74,7 @@ def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> 
         print(f"{split} ({len(ds)} images, precision {precision}):")
         print(format_report_line(res.summary))
         f1 = f1_at(res.peaks, res.corners, cfg.threshold, cfg.f1_px)
-        print(format_f1_line(f1, cfg.f1_px, cfg.threshold))
+        print(format_f1_line(f1, cfg.f1_px))
         results[split] = {**res.summary, **f1}
         if cfg.save_imgs:
             n = save_pictures(ds, res, cfg.output_dir, split)

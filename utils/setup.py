@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -12,7 +13,7 @@ from data.dataset import CornerDataset, DataConfig, collate
 from data.format import CropBox, DatasetError
 from models.hourglass import StackedHourglass, build_model
 from utils.checkpoint import CheckpointError, check_config, load_model_state, read_checkpoint
-from utils.config import DATA_KEYS, MODEL_KEYS, Config
+from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
 
 
 def data_config(cfg: Config, train: bool) -> DataConfig:
@@ -52,13 +53,9 @@ def make_loader(ds: CornerDataset, cfg: Config, shuffle: bool, device: torch.dev
                       persistent_workers=False, drop_last=lone_last)
 
 
-def check_sizes(cfg: Config) -> None:
-    """Refuse settings the network cannot train with, before any work is done."""
-    if cfg.input_size < 64:
-        raise ValueError(f"--input_size {cfg.input_size} is too small: the hourglass pools the input 64 times")
-    if cfg.train and cfg.batch_size == 1 and cfg.input_size < 128:
-        raise ValueError(f"--input_size {cfg.input_size} with --batch_size 1 leaves the innermost hourglass level "
-                         f"at 1x1, which BatchNorm cannot train on; use --input_size >= 128 or --batch_size >= 2")
+def check_sizes(cfg: Config, origin: dict[str, str] | None = None) -> None:
+    """Refuse settings the network cannot train with, before any work is done (one line naming the flag)."""
+    validate_config(cfg, origin)
 
 
 def model_from_config(cfg: Config) -> StackedHourglass:
@@ -84,6 +81,60 @@ def apply_checkpoint_config(cfg: Config, ckpt_path: str, ckpt: dict, given: set[
     for k in DATA_KEYS:
         if k in stored_data and k not in given:
             setattr(cfg, k, stored_data[k])
+
+
+# What one invocation decides, not the training run: never taken from a checkpoint when resuming.
+# (threshold and f1_px only shape the F1 report line, which checkpoint selection does not use.)
+NOT_RESTORED = ("ckpt", "train", "finetune", "device", "workers", "debug", "val_data", "save_imgs", "output_dir",
+                "threshold", "f1_px")
+
+
+def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: set[str]) -> dict[str, str]:
+    """Resuming: take every training setting the checkpoint's run used that the user did not give again.
+
+    Settings given explicitly win; when one differs from the checkpoint's, one line says so. Returns
+    where each restored value came from (for error messages). A checkpoint without stored settings
+    (an older format) keeps the flags as given, and a line says so.
+    """
+    stored = ckpt.get("config")
+    if not isinstance(stored, dict):
+        print(f"note: {ckpt_path} stores no training settings (older format); resuming with the flags given "
+              f"and their defaults")
+        return {}
+    origin, differ = {}, []
+    for f in fields(Config):
+        k = f.name
+        if k in NOT_RESTORED or k not in stored:
+            continue
+        v = stored[k]
+        if isinstance(f.default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if k in given:
+            if getattr(cfg, k) != v:
+                differ.append(f"--{k} {getattr(cfg, k)} (checkpoint: {v})")
+        else:
+            setattr(cfg, k, v)
+            origin[k] = f"from {ckpt_path}"
+    if differ:
+        print(f"note: resuming {ckpt_path} with " + ", ".join(differ) + ", as given")
+    return origin
+
+
+def override_schedule(optimizer, scheduler, cfg: Config, given: set[str]) -> None:
+    """Resuming with --lr, --lr_step or --lr_gamma given: the restored schedule continues with them.
+
+    The optimizer and schedule states carry the checkpoint's values; the learning rate becomes what
+    StepLR would give at this epoch had the run used the given ones from the start.
+    """
+    if not {"lr", "lr_step", "lr_gamma"} & given:
+        return
+    scheduler.step_size, scheduler.gamma = cfg.lr_step, cfg.lr_gamma
+    if "lr" in given:
+        scheduler.base_lrs = [cfg.lr] * len(optimizer.param_groups)
+    for g, base in zip(optimizer.param_groups, scheduler.base_lrs):
+        g["initial_lr"] = base
+        g["lr"] = base * cfg.lr_gamma ** (max(scheduler.last_epoch, 0) // cfg.lr_step)
+    scheduler._last_lr = [g["lr"] for g in optimizer.param_groups]
 
 
 def load_for_inference(ckpt_path: str, cfg: Config, given: set[str]) -> tuple[StackedHourglass, dict]:

@@ -22,7 +22,15 @@ from utils.config import Config
 from utils.engine import EvalSettings, evaluate, train_one_epoch
 from utils.metrics import f1_at, format_f1_line, format_report_line, precisions
 from utils.runtime import memory_format, needs_grad_scaler, pick_device, resolve_precision
-from utils.setup import apply_checkpoint_config, check_sizes, make_dataset, make_loader, model_from_config
+from utils.setup import (
+    apply_checkpoint_config,
+    check_sizes,
+    make_dataset,
+    make_loader,
+    model_from_config,
+    override_schedule,
+    restore_training_settings,
+)
 
 
 def seed_everything(seed: int) -> None:
@@ -255,16 +263,18 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
 
     ``stop_after`` ends the run after that many epochs of this process (for tests).
     """
-    check_sizes(cfg)
+    ckpt, origin = None, {}
+    if cfg.ckpt:
+        ckpt = read_checkpoint(cfg.ckpt)
+        apply_checkpoint_config(cfg, cfg.ckpt, ckpt, given)
+        if not cfg.finetune:  # resuming continues the checkpoint's run: all its training settings
+            origin = restore_training_settings(cfg, cfg.ckpt, ckpt, given)
+    check_sizes(cfg, origin)  # after the checkpoint's settings are in: they decide the sizes
     device = pick_device(cfg.device)
     # under torchrun: join the process group; only rank 0 prints, logs and writes checkpoints
     dctx, device = ddp.init_distributed(device)
     show_progress = show_progress and dctx.is_main
     precision = resolve_precision(cfg.precision, device)
-    ckpt = None
-    if cfg.ckpt:
-        ckpt = read_checkpoint(cfg.ckpt)
-        apply_checkpoint_config(cfg, cfg.ckpt, ckpt, given)
     seed_everything(cfg.seed)
     train_ds = make_dataset(cfg, "train", train=True)
     val_ds = make_dataset(cfg, "val", train=False)
@@ -291,6 +301,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             except (KeyError, ValueError) as e:
                 raise CheckpointError(f"{cfg.ckpt}: cannot resume the optimizer/schedule ({e}); "
                                       f"use --finetune True to start from its weights only") from e
+            override_schedule(optimizer, scheduler, cfg, given)
             start = int(ckpt["epoch"]) + 1
             best = float(ckpt.get("best_score", -math.inf))
             history = list(ckpt.get("history", []))
@@ -333,7 +344,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
                 vres.peaks, vres.corners = ddp.gather_list(vres.peaks, dctx), ddp.gather_list(vres.corners, dctx)
             print(train_log_lines(epoch, tm))
             print(format_report_line(vm))
-            print(format_f1_line(f1_at(vres.peaks, vres.corners, cfg.threshold, cfg.f1_px), cfg.f1_px, cfg.threshold))
+            print(format_f1_line(f1_at(vres.peaks, vres.corners, cfg.threshold, cfg.f1_px), cfg.f1_px))
             score = best_score(vm)
             row = {"epoch": epoch, "train_loss": tm["loss"], "val_loss": vm["loss"], "lr": scheduler.get_last_lr()[0],
                    "seconds": time.time() - t0, **{f"train_{k}": tm[k] for k in ("recall", "precision1",
