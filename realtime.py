@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -20,6 +21,7 @@ import numpy as np
 
 from data.format import DatasetError
 from utils.checkpoint import CheckpointError
+from utils.config import Parser
 from utils.inference import (
     DEFAULT_THRESHOLD,
     XTION_INTRINSICS,
@@ -35,8 +37,9 @@ RED, GREEN = (255, 0, 0), (0, 255, 0)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python realtime.py", description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    # no abbreviated flags; a bad flag is one line (ConfigError), printed by main with exit 2
+    ap = Parser(prog="python realtime.py", description=__doc__.split("\n")[0],
+                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--ckpt", required=True, help="trained checkpoint (gives model and preprocessing)")
     ap.add_argument("--source", required=True,
                     help="DIR (dataset or depth images), rosbag:PATH (ROS 1 .bag or ROS 2 folder), ros, "
@@ -177,12 +180,30 @@ class Outputs:
 
 
 # --- main -------------------------------------------------------------------------------
+def check_args(args: argparse.Namespace) -> None:
+    """One line naming the flag for a value out of range (NaN and infinity included)."""
+    rules = [("threshold", args.threshold > 0, "must be greater than 0"),
+             ("max_corners", args.max_corners >= 1, "must be at least 1"),
+             ("window", args.window >= 0, "must be 0 or more"),
+             ("min_distance", args.min_distance > 0, "must be greater than 0"),
+             ("video_fps", args.video_fps > 0, "must be greater than 0"),
+             ("max_dt", args.max_dt > 0, "must be greater than 0"),
+             ("every", args.every >= 1, "must be at least 1"),
+             ("max_frames", args.max_frames >= 0, "must be 0 (all) or more"),
+             ("depth_scale", args.depth_scale > 0, "must be greater than 0")]
+    for name, ok, what in rules:
+        v = getattr(args, name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"--{name} {v}: must be a finite number")
+        if not ok:
+            raise ValueError(f"--{name} {v}: {what}")
+
+
 def run(args: argparse.Namespace) -> int:
     from utils.sources import open_source
 
     intr = parse_intrinsics(args.intrinsics) if args.intrinsics else None
-    if args.threshold <= 0 or args.max_corners < 1 or args.window < 0:
-        raise ValueError("--threshold must be > 0, --max_corners >= 1 and --window >= 0")
+    check_args(args)
     if args.display == "on" and not display_available():
         raise ValueError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
                          "use --video FILE.mp4 or --frames DIR")
@@ -248,9 +269,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        return run(args)
+        return run(build_parser().parse_args(argv))
     except (DatasetError, CheckpointError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -476,7 +476,7 @@ def format_table(rows: list[Row], meta: dict, targets: list[dict]) -> str:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer cases and repetitions (under 2 min on 2 cores)")
     p.add_argument("--json", default="", help="also write the table as JSON to this file")
     p.add_argument("--markdown", default="", help="also write the table (markdown) to this file")

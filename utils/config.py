@@ -273,6 +273,12 @@ def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
                            f"or a larger --input_size")
     if not 0 <= cfg.rotate <= 180:
         raise bad("rotate", "must be in [0, 180] degrees")
+    if cfg.scale_aug < 0:
+        raise bad("scale_aug", "must be 0 (off) or more")
+    if not 0 <= cfg.warp_aug < 0.5:
+        raise bad("warp_aug", "must be in [0, 0.5): at 0.5 of the size two image corners can meet")
+    if not 0 <= cfg.noise_aug <= 1:
+        raise bad("noise_aug", "must be in [0, 1] (normalised depth units)")
     if not 0 < cfg.peak_threshold <= 1:
         raise bad("peak_threshold", "must be in (0, 1]: a fraction of the heatmap's maximum")
     if not 0 <= cfg.threshold < 1:

@@ -180,7 +180,7 @@ def plot(out: Path, runs: list[str]) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--data_dir", default="data/", help="dataset in the report's layout")
     ap.add_argument("--out", default="results/", help="where runs/, results.md and the plots go")
     ap.add_argument("--quick", action="store_true", help="a handful of samples and epochs (tests)")

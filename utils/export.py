@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     from data.format import DatasetError
     from utils.checkpoint import CheckpointError
 
-    ap = argparse.ArgumentParser(prog="python -m utils.export", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, prog="python -m utils.export", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", required=True, help="checkpoint written by training (model.pth)")
     ap.add_argument("--out", required=True, help="ONNX file to write")
     ap.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")

@@ -125,12 +125,31 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
 
 
 def window_median_depth(depth_m: np.ndarray, rc: Sequence[float], radius: int = 2) -> float | None:
-    """Median of the valid (finite, > 0) depth in the (2r+1)-square window at ``rc``; None if none."""
+    """Median of the valid (finite, > 0) depth in the (2r+1)-square window at ``rc``; None if none.
+
+    The window is clamped to the image on every side: a window partly outside keeps its part
+    inside, one wholly outside (or a non-finite ``rc``) has no depth. Both ends are clamped, so a
+    negative end never wraps round as a Python slice would.
+    """
     h, w = depth_m.shape[:2]
+    if not (math.isfinite(rc[0]) and math.isfinite(rc[1])):
+        return None
     r, c = int(round(rc[0])), int(round(rc[1]))
-    win = depth_m[max(r - radius, 0):min(r + radius + 1, h), max(c - radius, 0):min(c + radius + 1, w)]
+    r0, r1 = min(max(r - radius, 0), h), min(max(r + radius + 1, 0), h)
+    c0, c1 = min(max(c - radius, 0), w), min(max(c + radius + 1, 0), w)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    win = depth_m[r0:r1, c0:c1]
     vals = win[np.isfinite(win) & (win > 0)]
     return float(np.median(vals)) if vals.size else None
+
+
+def on_image(pk: np.ndarray, geom: Letterbox, shape: tuple[int, int]) -> np.ndarray:
+    """Flags of the input-frame peaks that lie on the image part of the letterboxed input, not its padding."""
+    pk = np.asarray(pk).reshape(-1, 2)
+    nh, nw = int(round(shape[0] * geom.scale)), int(round(shape[1] * geom.scale))  # as letterbox() places it
+    return ((pk[:, 0] >= geom.off_row) & (pk[:, 0] < geom.off_row + nh)
+            & (pk[:, 1] >= geom.off_col) & (pk[:, 1] < geom.off_col + nw))
 
 
 def backproject(frame_rc: Sequence[float], z: float, intrinsics: Sequence[float]) -> tuple[float, float, float]:
@@ -297,22 +316,37 @@ class CornerDetector:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
         return cls(spec, net, device=dev, name=Path(ckpt).name, **kw)
 
-    def peaks(self, heat: torch.Tensor, geom: Letterbox) -> tuple[np.ndarray, np.ndarray]:
-        """Ranked peaks reaching ``threshold`` (max-pool NMS on the tensor), in the input frame."""
+    def peaks(self, heat: torch.Tensor, geom: Letterbox, shape: tuple[int, int] | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Ranked peaks reaching ``threshold`` (max-pool NMS on the tensor), in the input frame.
+
+        With ``shape`` (the cropped image's rows and columns), peaks on the letterbox padding are
+        dropped before the best ``max_corners`` are taken: the padding is no part of the crop.
+        """
+        none = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.float32)
         top = float(heat.max())
         if not math.isfinite(top) or top < self.threshold or top <= 0:
-            return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.float32)
+            return none
         # find_peaks_torch thresholds relative to the maximum; this makes it the absolute --threshold
-        (pk, vals), = find_peaks_torch(heat[None, None], self.min_distance * geom.scale,
-                                       self.threshold / top, max_peaks=self.max_corners)
-        return pk, vals
+        (pk, vals), = find_peaks_torch(heat[None, None], self.min_distance * geom.scale, self.threshold / top)
+        if shape is not None:
+            keep = on_image(pk, geom, shape)
+            pk, vals = pk[keep], vals[keep]
+        return pk[:self.max_corners], vals[:self.max_corners]
 
     def corners_from_peaks(self, pk: np.ndarray, vals: np.ndarray, prep: Prepared) -> list[Corner]:
-        """Crop/frame coordinates, window-median depth and 3-D point of each input-frame peak."""
+        """Crop/frame coordinates, window-median depth and 3-D point of each input-frame peak.
+
+        A peak on the letterbox padding is dropped (it would be a point outside the crop); the others
+        are clamped to the crop's pixel range (a peak on the image's outermost input pixel can map up
+        to half a pixel past the last crop pixel), so every corner lies in the crop.
+        """
         out = []
         off = self.spec.offset
-        for rc, v in zip(prep.geom.to_image(pk), vals):
-            crop_rc = (float(rc[0]), float(rc[1]))
+        h, w = prep.depth_m.shape[:2]
+        keep = on_image(pk, prep.geom, (h, w))
+        for rc, v in zip(prep.geom.to_image(np.asarray(pk).reshape(-1, 2)[keep]), np.asarray(vals)[keep]):
+            crop_rc = (min(max(float(rc[0]), 0.0), h - 1.0), min(max(float(rc[1]), 0.0), w - 1.0))
             frame_rc = (crop_rc[0] + off[0], crop_rc[1] + off[1])
             z = window_median_depth(prep.depth_m, crop_rc, self.window)
             if z is not None:
@@ -331,7 +365,7 @@ class CornerDetector:
             torch.cuda.synchronize()
         t2 = time.perf_counter()
         heat = heat.detach().float().reshape(heat.shape[-2:])
-        pk, vals = self.peaks(heat, prep.geom)
+        pk, vals = self.peaks(heat, prep.geom, prep.depth_m.shape[:2])
         corners = self.corners_from_peaks(pk, vals, prep)
         t3 = time.perf_counter()
         return Detection(corners, heat, prep, {"preprocess": t1 - t0, "network": t2 - t1, "peaks": t3 - t2})
@@ -434,7 +468,8 @@ def bench_table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m utils.inference", description="Latency benchmark of the detector")
+    ap = argparse.ArgumentParser(allow_abbrev=False, prog="python -m utils.inference",
+                                 description="Latency benchmark of the detector")
     ap.add_argument("--bench", action="store_true", help="run the benchmark (the only action)")
     ap.add_argument("--ckpt", default=None, help="checkpoint (default: random weights of the report's size)")
     ap.add_argument("--frames", type=int, default=10, help="timed frames per configuration")

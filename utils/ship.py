@@ -37,7 +37,7 @@ def ship(src: str, out: str, fp16: bool = False, force: bool = False) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--ckpt", required=True, help="training checkpoint to slim down")
     ap.add_argument("--out", required=True, help="output file")
     ap.add_argument("--fp16", action="store_true", help="store floating-point weights as float16")

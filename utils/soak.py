@@ -70,7 +70,8 @@ def soak(epochs: int = 20, workers: int = 0, samples: int = 6, input_size: int =
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--workers", type=int, default=0, help="data loader workers (0 = load in this process)")
     p.add_argument("--samples", type=int, default=6)
