@@ -257,14 +257,14 @@ def test_train_one_epoch_then_evaluate_prints_f1(vicos, tmp_path, capsys):
     fit(cfg, given, show_progress=False)
     lines = capsys.readouterr().out.splitlines()
     i = next(k for k, line in enumerate(lines) if line.startswith(" * Recall(%)"))
-    assert lines[i + 1].startswith(" * F1@20px (peaks >= 0.5): Precision(%): ")
+    assert lines[i + 1].startswith(" * F1@20px (ViCoS: per-image mean, best threshold ")
     cfg, given = parse_config(argv + ["--train", "False", "--ckpt", str(tmp_path / "ck" / "hg_ckpt_0.pth"),
                                       "--f1_px", "5", "--threshold", "0"])
     res = run_evaluation(cfg, given, show_progress=False)
     lines = capsys.readouterr().out.splitlines()
     i = next(k for k, line in enumerate(lines) if line.startswith(" * Recall(%)"))
-    assert lines[i + 1].startswith(" * F1@5px (peaks >= 0): ")
-    # with threshold 0 every peak counts: TP + FN is the number of visible corners of the split
+    assert lines[i + 1].startswith(" * F1@5px (ViCoS: per-image mean, best threshold ")
+    # whatever threshold the sweep chose, TP + FN is the number of visible corners of the split
     assert res["val"]["tp"] + res["val"]["fn"] == sum(
         int(np.isfinite(read_corners_csv(f.csv, shape=None)[1]).all(axis=1).sum())
         for f in list_samples(report / "val_dataset"))
