@@ -308,6 +308,9 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             if isinstance(ckpt.get("torch_rng_state"), torch.Tensor):
                 torch.set_rng_state(ckpt["torch_rng_state"])
             print(f"resuming from {cfg.ckpt} at epoch {start}")
+            if start >= cfg.num_epochs:
+                print(f"note: the run's last epoch (--num_epochs {cfg.num_epochs}) is done; nothing to train "
+                      f"(give a larger --num_epochs to continue)")
         else:
             print(f"fine-tuning from the weights of {cfg.ckpt} with a fresh optimizer")
     ev = EvalSettings(cfg.min_distance, cfg.peak_threshold, cfg.match_px)
