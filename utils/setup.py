@@ -92,7 +92,8 @@ NOT_RESTORED = ("ckpt", "train", "finetune", "device", "workers", "debug", "val_
 def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: set[str]) -> dict[str, str]:
     """Resuming: take every training setting the checkpoint's run used that the user did not give again.
 
-    Settings given explicitly win; when one differs from the checkpoint's, one line says so. Returns
+    Settings given explicitly win; when one differs from the checkpoint's, one line says so. Not given,
+    ``--ckpt_dir`` is the resumed checkpoint's folder (the one above, for ``best_ckpt/model.pth``). Returns
     where each restored value came from (for error messages). A checkpoint without stored settings
     (an older format) keeps the flags as given, and a line says so.
     """
@@ -107,6 +108,9 @@ def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: se
         if k in NOT_RESTORED or k not in stored:
             continue
         v = stored[k]
+        if k == "ckpt_dir":  # the run goes on beside the checkpoint it resumes, wherever that now lies
+            folder = Path(ckpt_path).parent
+            v = str(folder.parent if folder.name == "best_ckpt" else folder)
         if isinstance(f.default, float) and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         if k in given:
