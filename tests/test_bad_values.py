@@ -24,6 +24,8 @@ BAD = [  # (flags, what the one line must contain)
     (["--sigma", "-1"], "--sigma -1"),
     (["--sigma", "nan"], "--sigma nan"),
     (["--sigma", "3"], "--sigma 3"),  # 0.39 pixels of the 64-pixel input
+    (["--train", "False", "--sigma", "0"], "--sigma 0"),  # evaluating: no sub-pixel rule, still > 0
+    (["--train", "False", "--sigma", "-1"], "--sigma -1"),
     (["--input_size", "32"], "--input_size 32"),
     (["--batch_size", "1"], "--batch_size 1"),  # 64 px with batch 1: BatchNorm's 1x1 level
     (["--batch_size", "0"], "--batch_size 0"),
@@ -65,21 +67,22 @@ BAD = [  # (flags, what the one line must contain)
 def base(tmp_path_factory) -> list[str]:
     root = tmp_path_factory.mktemp("bad")
     data = write_dataset(root / "data", 2, 1, seed=31)
-    return ["--data_dir", str(data), "--ckpt_dir", str(root / "ck"), "--log_dir", "", "--log_images", "False",
+    return ["--data_dir", str(data), "--log_dir", "", "--log_images", "False",
             "--features", "16", "--stacks", "1", "--input_size", "64", "--batch_size", "2", "--num_epochs", "1",
             "--precision", "fp32"]
 
 
 @pytest.mark.parametrize("flags,named", BAD, ids=[" ".join(f) for f, _ in BAD])
-def test_bad_value_is_one_line_and_exit_2(base, flags, named, capsys):
-    rc = cli.main([*base, *flags])  # the later flag wins
+def test_bad_value_is_one_line_and_exit_2(base, flags, named, capsys, tmp_path):
+    ck = tmp_path / "ck"
+    rc = cli.main([*base, "--ckpt_dir", str(ck), *flags])  # the later flag wins
     out, err = capsys.readouterr()
     assert rc == 2, (out, err)
     assert "Traceback" not in err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and named in lines[0], err
     assert "training on" not in out  # refused before any work
-    assert not Path(base[base.index("--ckpt_dir") + 1]).exists()
+    assert not ck.exists()
 
 
 def test_valid_edges_are_accepted(base, capsys):
@@ -94,8 +97,8 @@ def test_valid_edges_are_accepted(base, capsys):
 @pytest.mark.parametrize("flags,named", [(["--features", "15"], "--features 15"), (["--sigma", "0"], "--sigma 0"),
                                          (["--input", "256"], "--input 256")])
 def test_through_the_real_command_line(base, flags, named, tmp_path):
-    r = subprocess.run([sys.executable, str(ROOT / "main.py"), *base, *flags], cwd=tmp_path, capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run([sys.executable, str(ROOT / "main.py"), *base, "--ckpt_dir", str(tmp_path / "ck"), *flags],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
