@@ -135,8 +135,8 @@ HELP = {
     "min_distance": "minimum distance between two peaks, cropped-frame pixels",
     "peak_threshold": "a peak must reach this fraction of the heatmap's maximum",
     "match_px": "a peak within this many cropped-frame pixels of a visible corner is a true positive",
-    "f1_px": "radius, cropped-frame pixels, of the F1 line's one-to-one peak-corner matching (the ViCoS "
-             "benchmark uses 20 px)",
+    "f1_px": "radius, cropped-frame pixels, of the F1 line's one-to-one peak-corner assignment: a pair "
+             "counts when strictly closer (the ViCoS benchmark uses 20 px)",
     "threshold": "F1 line: 0 reports the best of the score thresholds 0.01..0.99 (the ViCoS benchmark's "
                  "protocol) and the one it chose; a value in (0, 1) fixes it: a peak counts when its heatmap "
                  "value exceeds it (absolute; targets peak at 1.0)",
