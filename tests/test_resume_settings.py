@@ -89,12 +89,13 @@ def test_flags_given_again_win_and_one_line_says_so(runs, capsys):
     ck = _copy(root, "override")
     capsys.readouterr()
     assert cli.main(["--ckpt", str(ck / "hg_ckpt_0.pth"), "--lr", "0.004", "--batch_size", "3",
-                     "--max_samples", "3"]) == 0
+                     "--max_samples", "3", "--ckpt_dir", str(ck) + "/"]) == 0
     out = capsys.readouterr().out
     notes = [ln for ln in out.splitlines() if ln.startswith("note: resuming")]
     assert len(notes) == 1, out
     assert "--lr 0.004 (checkpoint: 0.002)" in notes[0] and "--batch_size 3 (checkpoint: 2)" in notes[0]
-    assert "max_samples" not in notes[0]  # given again with the checkpoint's value: nothing to say
+    # given again with the checkpoint's value (the folder spelled otherwise): nothing to say
+    assert "max_samples" not in notes[0] and "ckpt_dir" not in notes[0]
     ckpt = read_checkpoint(ck / "hg_ckpt_1.pth")
     assert ckpt["config"]["lr"] == 0.004 and ckpt["config"]["batch_size"] == 3
     assert ckpt["config"]["stack_loss"] == "last"  # not given: still the checkpoint's

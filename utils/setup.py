@@ -114,7 +114,7 @@ def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: se
         if isinstance(f.default, float) and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         if k in given:
-            if getattr(cfg, k) != v:
+            if not _same_setting(k, getattr(cfg, k), v):
                 differ.append(f"--{k} {getattr(cfg, k)} (checkpoint: {v})")
         else:
             setattr(cfg, k, v)
@@ -122,6 +122,16 @@ def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: se
     if differ:
         print(f"note: resuming {ckpt_path} with " + ", ".join(differ) + ", as given")
     return origin
+
+
+PATH_KEYS = ("data_dir", "ckpt_dir", "log_dir", "pretrained")
+
+
+def _same_setting(k: str, a, b) -> bool:
+    """Equal values; folders and files compare as the paths they name (``ck/`` is ``./ck``)."""
+    if k in PATH_KEYS and a and b:
+        return Path(a).resolve() == Path(b).resolve()
+    return a == b
 
 
 def override_schedule(optimizer, scheduler, cfg: Config, given: set[str]) -> None:
