@@ -14,6 +14,7 @@ import json
 import re
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,13 +39,27 @@ MIN_AREA = 6  # px; the synthetic generator labels tapes down to 6 visible px
 # and a colour's mask is the union of its ranges (red needs two: it wraps at 0/180).
 # Saturation floors are high so that the grey towel and paperboard never pass;
 # value floors are low because tape in the towel's shadow still keeps its hue.
+# Yellow starts at hue 20 (40 degrees) and saturation 130: brown paperboard and wood
+# (hue 22-42 degrees, saturation up to 0.5-0.65) lie just below; the yellow tape is at
+# 50-60 degrees and 0.8+. The per-frame table exclusion (below) is the main guard.
 DEFAULT_COLORS: dict[str, dict[str, Any]] = {
     "red": {"ranges": [[[0, 110, 50], [8, 255, 255]], [[165, 110, 50], [179, 255, 255]]], "min_area": MIN_AREA},
     "green": {"ranges": [[[40, 90, 40], [85, 255, 255]]], "min_area": MIN_AREA},
-    "yellow": {"ranges": [[[18, 110, 80], [34, 255, 255]]], "min_area": MIN_AREA},
+    "yellow": {"ranges": [[[20, 130, 80], [34, 255, 255]]], "min_area": MIN_AREA},
     "blue": {"ranges": [[[95, 110, 40], [130, 255, 255]]], "min_area": MIN_AREA},
 }
 MORPH_KERNEL = 3  # px; opening removes specks, closing fills holes left by glare
+
+# The table. A brown (paperboard) or wooden top is itself an orange-yellow of saturation
+# 0.3-0.65, inside the yellow range; so the table's colour is estimated from each frame and
+# pixels of that colour are no tape's. The estimate is the densest (hue, saturation) cell of
+# the frame, refined to the median and spread of the pixels around it; a pixel is table-like
+# when its hue and saturation both lie within TABLE_SPREADS robust deviations of the table's.
+TABLE_SPREADS = 5.0
+TABLE_MIN_TOL = (4.0, 16.0)  # hue (OpenCV units), saturation: the narrowest table envelope
+TABLE_MAX_TOL = (12.0, 48.0)  # and the widest, so a noisy estimate never swallows a tape
+TABLE_MIN_SAT = 40  # a table less saturated than this matches no tape range: nothing to exclude
+TABLE_MIN_SHARE = 0.15  # the densest colour must cover this share of the frame to be the table
 
 RGB_NAME = re.compile(r"^image(\d+)(?:_rgb)?\.png$", re.IGNORECASE)
 
@@ -92,26 +107,86 @@ def color_mask(hsv: np.ndarray, spec: dict[str, Any]) -> np.ndarray:
     return mask
 
 
+@dataclass(frozen=True)
+class TableColour:
+    """The table's colour in a frame: hue (OpenCV 0..179) and saturation (0..255), and their tolerances."""
+
+    hue: float
+    sat: float
+    hue_tol: float
+    sat_tol: float
+
+    def mask(self, hsv: np.ndarray) -> np.ndarray:
+        """Boolean mask of the table-like pixels of an HSV image."""
+        h = hsv[..., 0].astype(np.float32)
+        dh = np.abs((h - self.hue + 90.0) % 180.0 - 90.0)
+        ds = np.abs(hsv[..., 1].astype(np.float32) - self.sat)
+        return (dh <= self.hue_tol) & (ds <= self.sat_tol)
+
+
+def _circ(h: np.ndarray, centre: float) -> np.ndarray:
+    """Hue differences ``h - centre`` wrapped into -90..90 (OpenCV hue units)."""
+    return (h - centre + 90.0) % 180.0 - 90.0
+
+
+def estimate_table(hsv: np.ndarray) -> TableColour | None:
+    """The table's colour from the frame's densest (hue, saturation) cell, or None where it is too grey to matter.
+
+    Only pixels bright enough to have a hue count (value >= 40). The pixels within the widest
+    tolerance of the cell's centre give a median, twice (the second time about the first median);
+    those about the final median give the robust spread (1.4826 MAD) that sets the envelope.
+    """
+    px = hsv[::2, ::2].reshape(-1, 3)
+    px = px[px[:, 2] >= 40]
+    if len(px) < 100:
+        return None
+    h, sat = px[:, 0].astype(np.float32), px[:, 1].astype(np.float32)
+    hist, _, _ = np.histogram2d(h, sat, bins=(30, 32), range=((0, 180), (0, 256)))
+    hist = hist + np.roll(hist, 1, 0) + np.roll(hist, -1, 0)  # hue wraps; 3 cells wide
+    hi, si = np.unravel_index(np.argmax(hist), hist.shape)
+    hue0, sat0 = (hi + 0.5) * 6.0, (si + 0.5) * 8.0
+    if sat0 < TABLE_MIN_SAT:
+        return None
+    near = (np.abs(_circ(h, hue0)) <= TABLE_MAX_TOL[0]) & (np.abs(sat - sat0) <= TABLE_MAX_TOL[1])
+    if near.mean() < TABLE_MIN_SHARE:
+        return None
+    for _ in range(2):  # median, then again about the refined centre
+        dh = _circ(h[near], hue0)
+        hue0 = float((hue0 + np.median(dh)) % 180.0)
+        sat0 = float(np.median(sat[near]))
+        near = (np.abs(_circ(h, hue0)) <= TABLE_MAX_TOL[0]) & (np.abs(sat - sat0) <= TABLE_MAX_TOL[1])
+    dh, ds = _circ(h[near], hue0), sat[near] - sat0
+    mad_h = 1.4826 * float(np.median(np.abs(dh - np.median(dh))))
+    mad_s = 1.4826 * float(np.median(np.abs(ds - np.median(ds))))
+    tol_h = float(np.clip(TABLE_SPREADS * mad_h, TABLE_MIN_TOL[0], TABLE_MAX_TOL[0]))
+    tol_s = float(np.clip(TABLE_SPREADS * mad_s, TABLE_MIN_TOL[1], TABLE_MAX_TOL[1]))
+    return TableColour(hue0, sat0, tol_h, tol_s)
+
+
 def find_blob(mask: np.ndarray, min_area: float) -> tuple[np.ndarray | None, int]:
     """Centroid (row, col) of the largest cleaned blob of ``mask`` and the number of blobs kept.
 
     The blob is chosen on the cleaned mask, but its centroid is taken over the
     raw mask pixels near it: opening and closing shift the centre of small or
-    thin (partly hidden) pieces of tape, the raw pixels do not.
+    thin (partly hidden) pieces of tape, the raw pixels do not. A blob's area is
+    its count of raw mask pixels, so closing cannot grow a few scattered specks
+    (or a tape showing fewer pixels than the labels' rule) into a blob.
     """
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (MORPH_KERNEL, MORPH_KERNEL))
     closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
     clean = cv2.morphologyEx(cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel), cv2.MORPH_CLOSE, kernel)
+    raw = mask > 0
     for candidate in (clean, closed):
         # Opening erases a thin sliver of tape peeking out from under a fold; when
         # nothing survives it, the closed-only mask (same area floor) is tried.
-        _, labels, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=8)
-        keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_area) + 1
+        n, labels = cv2.connectedComponents(candidate, connectivity=8)
+        area = np.bincount(labels[raw], minlength=n)
+        keep = np.flatnonzero(area[1:] >= min_area) + 1
         if keep.size:
             break
     else:
         return None, 0
-    best = keep[np.argmax(stats[keep, cv2.CC_STAT_AREA])]
+    best = keep[np.argmax(area[keep])]
     blob = (labels == best).astype(np.uint8)
     near = cv2.dilate(blob, kernel) > 0
     rows, cols = np.nonzero(near & (mask > 0))
@@ -124,6 +199,7 @@ def annotate_rgb(rgb: np.ndarray, colors: dict | None = None,
                  on_multiple: Callable[[str, int], None] | None = None) -> np.ndarray:
     """Corners (4, 2) float64 (row, col) in ``COLORS`` order from an RGB uint8 image; NaN = absent.
 
+    Pixels of the table's own colour (``estimate_table``) are no tape's, whatever the ranges say.
     ``on_multiple(color, n)`` is called when a colour has several blobs above the
     minimum area (the largest one is used).
     """
@@ -132,10 +208,15 @@ def annotate_rgb(rgb: np.ndarray, colors: dict | None = None,
         raise ValueError(f"annotate_rgb expects an HxWx3 uint8 RGB image, got {rgb.dtype} {rgb.shape}")
     table = DEFAULT_COLORS if colors is None else colors
     hsv = cv2.cvtColor(np.ascontiguousarray(rgb[:, :, :3]), cv2.COLOR_RGB2HSV)
+    top = estimate_table(hsv)
+    table_like = None if top is None else top.mask(hsv)
     out = np.full((len(COLORS), 2), np.nan)
     for i, name in enumerate(COLORS):
         spec = table[name]
-        centre, count = find_blob(color_mask(hsv, spec), spec.get("min_area", 1))
+        mask = color_mask(hsv, spec)
+        if table_like is not None:
+            mask[table_like] = 0
+        centre, count = find_blob(mask, spec.get("min_area", 1))
         if centre is not None:
             out[i] = centre
         if count > 1 and on_multiple is not None:

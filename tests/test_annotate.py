@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from data import annotate, annotate_accuracy
-from data.annotate import DEFAULT_COLORS, annotate_rgb, default_colors, load_colors
+from data.annotate import DEFAULT_COLORS, annotate_rgb, default_colors, estimate_table, load_colors
+from data.annotate_accuracy import TABLES, measure_tables
 from data.format import (
     COLORS,
     DEFAULT_CROP,
@@ -30,13 +31,14 @@ TAPE_RGB = {"red": (215, 30, 35), "green": (40, 165, 70), "yellow": (235, 215, 4
 def draw_scene(shape: tuple[int, int] = (304, 496), tapes: dict[str, tuple[int, int, int]] | None = None,
                towel: tuple[int, int, int, int] | None = (60, 80, 180, 300),
                occluders: list[tuple[int, int, int, int]] = (),
-               shade: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+               shade: dict[str, float] | None = None,
+               table: tuple[int, int, int] = PAPERBOARD) -> tuple[np.ndarray, np.ndarray]:
     """RGB scene with square tapes ``{colour: (row, col, side)}``; returns it and the exact visible centroids.
 
     ``occluders`` are towel-coloured rectangles (r0, c0, r1, c1) drawn over the tape.
     """
     img = np.empty((*shape, 3), np.uint8)
-    img[:] = PAPERBOARD
+    img[:] = table
     if towel is not None:
         r0, c0, r1, c1 = towel
         img[r0:r1, c0:c1] = TOWEL
@@ -137,6 +139,59 @@ def test_blurred_edges_stay_within_tolerance():
     img, labels = draw_scene(tapes=tapes)
     img = cv2.GaussianBlur(img, (5, 5), 1.0)
     assert np.max(np.hypot(*(annotate_rgb(img) - labels).T)) < 1.0
+
+
+# --- tables whose own colour is orange-yellow ------------------------------------------
+HONEY_OAK = (196, 150, 70)  # hue 38 degrees, saturation 0.64: inside the old yellow range
+KRAFT = (190, 152, 100)  # paperboard, hue 35 degrees, saturation 0.47
+
+
+@pytest.mark.parametrize("table", [HONEY_OAK, KRAFT])
+def test_yellow_tape_on_a_yellowish_table(table):
+    rng = np.random.default_rng(3)
+    tapes = {"red": (70, 90, 10), "green": (80, 270, 12), "yellow": (220, 100, 9), "blue": (200, 400, 11)}
+    img, labels = draw_scene(tapes=tapes, table=table)
+    noisy = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
+    top = estimate_table(hsv)
+    assert top is not None and top.mask(hsv)[0, 0] and not top.mask(hsv)[224, 104]  # table, not the tape
+    assert np.max(np.hypot(*(annotate_rgb(noisy) - labels).T)) < 0.2
+    # the yellow tape folded under: nothing yellow is reported, however much of the table there is
+    hidden, _ = draw_scene(tapes={k: v for k, v in tapes.items() if k != "yellow"}, table=table)
+    hidden = np.clip(hidden + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+    got = annotate_rgb(hidden)
+    assert np.isnan(got[2]).all() and np.isfinite(got[[0, 1, 3]]).all()
+
+
+def test_grey_frame_has_no_table_to_exclude():
+    img, _ = draw_scene(tapes={}, table=(128, 128, 128))
+    assert estimate_table(cv2.cvtColor(img, cv2.COLOR_RGB2HSV)) is None
+
+
+def test_few_specks_do_not_make_a_tape():
+    # 5 yellow pixels round a hole: closing fills the hole to a 6 px blob, but only 5 are yellow (< MIN_AREA)
+    img, _ = draw_scene(tapes={}, towel=None, table=(128, 128, 128))
+    for r, c in [(99, 100), (100, 99), (100, 101), (101, 100), (101, 101)]:
+        img[r, c] = TAPE_RGB["yellow"]
+    assert np.isnan(annotate_rgb(img)).all()
+
+
+@pytest.mark.parametrize("table", list(TABLES))
+def test_rendered_towels_on_each_table_colour(table):
+    """Issue 14: on brown (paperboard), grey, white and wood tables the annotation finds >= 95% of the
+    visible tapes within 2 px and reports at most 2% of the hidden ones (60 rendered frames each)."""
+    acc = measure_tables(60, [table])[table]
+    assert acc.images == 60 and acc.hidden >= 20 and acc.visible >= 150
+    assert acc.share >= 0.95, (table, acc.within, acc.visible, acc.worst[:5])
+    assert acc.false_reports <= 0.02 * acc.hidden, (table, acc.false_reports, acc.hidden, acc.worst[:5])
+
+
+def test_tables_cli(capsys):
+    assert annotate_accuracy.main(["--tables", "2", "--table", "wood", "--table", "white"]) == 0
+    out = capsys.readouterr().out
+    assert "wood table:" in out and "white table:" in out and "brown" not in out and "PASS" in out
+    with pytest.raises(SystemExit):
+        annotate_accuracy.main([])
 
 
 @settings(max_examples=25, deadline=None)
