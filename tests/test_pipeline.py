@@ -8,8 +8,8 @@ from PIL import Image, ImageFilter
 
 from data import transforms as T
 from data.channels import dec_channels, make_channels
-from data.dataset import CornerDataset, DataConfig, list_samples
-from data.format import DEFAULT_CROP, DatasetError
+from data.dataset import CornerDataset, DataConfig, augment, list_samples
+from data.format import CROP_SHAPE, DEFAULT_CROP, DatasetError, write_corners_csv, write_depth_tif
 from tests.tiny_data import write_dataset
 from utils.targets import gaussian_heatmap
 
@@ -90,6 +90,61 @@ def test_augmentation_moves_corners_with_the_image(aug):
     _check_aug(img, corners, out, new)
 
 
+def _spot_at(image: np.ndarray, c: np.ndarray, r: int = 3, fn=np.argmax) -> np.ndarray:
+    """Position of the extreme (``fn``) of ``image`` in a (2r+1)-square window about ``c``."""
+    r0, c0 = int(round(c[0])), int(round(c[1]))
+    top, left = max(0, r0 - r), max(0, c0 - r)
+    win = image[top:r0 + r + 1, left:c0 + r + 1]
+    return np.array(np.unravel_index(fn(win), win.shape), dtype=float) + [top, left]
+
+
+def test_augment_moves_the_corners_with_the_image():
+    """data.dataset.augment, whatever it draws (flip, crop, rotation, none), moves the corners with the image."""
+    shape = (120, 160)
+    corners = np.array([[30.0, 40.0], [60.0, 100.0], [90.0, 70.0], [45.0, 130.0], [np.nan, np.nan]])
+    img = _bright_spot_image(shape, corners)[:, :, None]
+    kinds = set()
+    checked = 0
+    for seed in range(24):
+        rng = np.random.default_rng(seed)
+        flip, crop = np.random.default_rng(seed).random(2) < 0.5  # augment's first two draws
+        kinds.add((bool(flip), bool(crop)))
+        out, new = augment(img, corners, rng, 10.0 if seed % 2 else 0.0)
+        assert out.shape == img.shape and np.isnan(new[4]).all()
+        for c in new:
+            if np.isfinite(c).all():
+                assert np.hypot(*(_spot_at(out[:, :, 0], c) - c)) <= 1.0, (seed, flip, crop, c)
+                checked += 1
+    assert kinds == {(False, False), (False, True), (True, False), (True, True)} and checked >= 80
+
+
+def test_dataset_image_corners_and_target_agree_after_augmentation(tmp_path):
+    """Through CornerDataset: the depth dip at each corner, the corner and the target peak stay together."""
+    rng = np.random.default_rng(8)
+    split = tmp_path / "train_dataset"
+    split.mkdir()
+    for i in range(3):
+        corners = np.stack([rng.uniform(60, 240, 4), rng.uniform(90, 400, 4)], axis=1)
+        depth = 1.0 - 0.05 * gaussian_heatmap(corners, CROP_SHAPE, sigma=2)
+        write_depth_tif(split / f"image{i}.tif", depth, "float")
+        write_corners_csv(split / f"image{i}.csv", corners)
+    cfg = DataConfig(crop=DEFAULT_CROP, input_size=495, augment=True, channels="depth", seed=2)
+    ds = CornerDataset(split, cfg)
+    checked = 0
+    for epoch in range(4):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            s = ds[i]
+            g = T.Letterbox.from_array(s["geom"].tolist())
+            image, target = s["image"][0].numpy(), s["target"][0].numpy()
+            for c in g.to_input(s["corners"].numpy()):
+                if np.isfinite(c).all():
+                    assert np.hypot(*(_spot_at(image, c, fn=np.argmin) - c)) <= 1.0, (epoch, i, c)
+                    assert np.hypot(*(_spot_at(target, c) - c)) <= 1.0, (epoch, i, c)
+                    checked += 1
+    assert checked >= 40
+
+
 def test_corner_pushed_out_becomes_invisible():
     corners = np.array([[5.0, 5.0], [60.0, 80.0]])
     _, new = T.crop_rescale(np.zeros((120, 160), np.float32), corners, 20, 20, 96, 128)
@@ -156,13 +211,37 @@ def test_dataset_augmented_target_peaks_within_1px(tmp_path):
 
 
 def test_augmentation_is_seeded_by_epoch_and_index(tmp_path):
-    write_dataset(tmp_path, 2, 1, seed=6)
+    """Two copies of one sample: each (epoch, index) draws its own augmentation, the same whatever the
+    order of access or the dataset object; another --seed draws other ones."""
+    import shutil
+
+    write_dataset(tmp_path, 1, 0, seed=6)
+    split = tmp_path / "train_dataset"
+    for ext in (".tif", ".png", ".csv"):
+        shutil.copy(split / f"image0{ext}", split / f"image1{ext}")
     cfg = DataConfig(crop=DEFAULT_CROP, input_size=128, augment=True, seed=1)
-    a = CornerDataset(tmp_path / "train_dataset", cfg)
-    b = CornerDataset(tmp_path / "train_dataset", cfg)
-    a.set_epoch(2)
-    b.set_epoch(2)
-    assert (a[1]["image"] == b[1]["image"]).all()
+    a = CornerDataset(split, cfg)
+    epochs = range(6)
+    seen = {}
+    for e in epochs:
+        a.set_epoch(e)
+        for i in (0, 1):
+            seen[e, i] = a[i]["image"].numpy()
+    # the two copies are augmented differently in some epoch, and a sample differently across epochs
+    assert any(not np.array_equal(seen[e, 0], seen[e, 1]) for e in epochs)
+    assert len({seen[e, 1].tobytes() for e in epochs}) >= 3
+    # a fresh dataset, epochs and samples visited backwards: the same image for each (epoch, index)
+    b = CornerDataset(split, cfg)
+    for e in reversed(epochs):
+        b.set_epoch(e)
+        for i in (1, 0):
+            assert np.array_equal(b[i]["image"].numpy(), seen[e, i]), (e, i)
+    c = CornerDataset(split, DataConfig(crop=DEFAULT_CROP, input_size=128, augment=True, seed=2))
+    differs = 0
+    for e in epochs:
+        c.set_epoch(e)
+        differs += not np.array_equal(c[0]["image"].numpy(), seen[e, 0])
+    assert differs >= 2
 
 
 def test_float_depth_dataset_and_rgb_mode(tmp_path):
