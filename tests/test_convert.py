@@ -76,6 +76,11 @@ def expected(x: float, y: float) -> np.ndarray:
     return (np.array([y, x]) + 0.5) * SCALE - 0.5
 
 
+# The pixel-centre resize and naive scaling (p * SCALE) differ by 0.5 * (1 - SCALE) = 0.25 px here;
+# the sidecar keeps full precision, the CSV 2 decimals (and a corner at the origin is nudged by 0.01 px).
+TOL = 0.02
+
+
 def read_sources(out: Path) -> dict[str, dict]:
     with open(out / "sources.csv", newline="") as f:
         return {r["source"]: r for r in csv.DictReader(f)}
@@ -112,12 +117,12 @@ def test_vicos_corners_directions_depth(vicos, capsys):
             want, want_dir = expected(x1, y1), expected(x2, y2)
             c = side["corners"][i]
             assert c["name"] == names[i] == convert.corner_names(1)[i]
-            assert np.abs(np.array(c["point"]) - want).max() <= 0.5
-            assert np.abs(np.array(c["direction"]) - want_dir).max() <= 0.5
+            assert np.abs(np.array(c["point"]) - want).max() <= TOL
+            assert np.abs(np.array(c["direction"]) - want_dir).max() <= TOL
             inside = 0 <= want[0] < OUT_SIZE[0] and 0 <= want[1] < OUT_SIZE[1]
             assert c["in_frame"] == inside
             if inside:
-                assert np.abs(pts[i] - want).max() <= 0.5
+                assert np.abs(pts[i] - want).max() <= TOL
             else:
                 assert np.isnan(pts[i]).all()  # the CSV cannot hold it; the sidecar keeps it
                 n_outside += 1

@@ -101,6 +101,23 @@ def test_hand_computed_recall_and_precision():
     assert s["images_with_4_peaks"] == 1
 
 
+def test_recall_counts_only_the_top_min_4_p_peaks():
+    # 4 visible corners, 6 peaks ranked F, T, T, T, T, F: the top 4 hold 3 hits (all 6 hold 4)
+    six = ImageScore(n_visible=4, tp=np.array([False, True, True, True, True, False]))
+    assert six.recall == 0.75
+    # 3 peaks (P < 4): all of them count, T, F, T -> 2 of 4
+    three = ImageScore(n_visible=4, tp=np.array([True, False, True]))
+    assert three.recall == 0.5
+    # 2 visible corners, 5 peaks F, F, F, F, T: the hit at rank 5 does not count
+    late = ImageScore(n_visible=2, tp=np.array([False, False, False, False, True]))
+    assert late.recall == 0.0
+    assert summarize([six, three, late])["recall"] == pytest.approx(100 * (0.75 + 0.5 + 0.0) / 3)
+    # and through score_image: 5 ranked peaks on 4 corners, the first a miss
+    corners = np.array([[10, 10], [10, 90], [90, 90], [90, 10]], float)
+    peaks = np.array([[50, 50], [10, 11], [11, 90], [90, 89], [89, 10]])
+    assert score_image(peaks, corners, 8).recall == 0.75
+
+
 def test_duplicate_peaks_on_one_corner_count_once():
     corners = np.array([[30, 30], NAN, NAN, NAN])
     sc = score_image(np.array([[30, 31], [31, 30]]), corners, 8)
