@@ -231,23 +231,63 @@ def _tiny_fit(tmp_path: Path, data: Path, extra: list[str]):
     return fit(cfg, given, show_progress=False)
 
 
-def test_checkpoint_disk_full_stops_clearly(tmp_path, good_ckpt, monkeypatch):
+class _HalfWrite:
+    """A file whose first write stores half the bytes, then fails as a full disk does."""
+
+    def __init__(self, f):
+        self.f = f
+
+    def write(self, data) -> int:
+        self.f.write(bytes(data[: len(data) // 2]))
+        self.f.flush()
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    def __getattr__(self, name):
+        return getattr(self.f, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return self.f.__exit__(*exc)
+
+
+@pytest.mark.parametrize("hit", ["best_ckpt", "periodic"])
+def test_checkpoint_disk_full_stops_clearly(tmp_path, good_ckpt, monkeypatch, hit):
+    """The disk fills half-way through the real write of one of epoch 1's checkpoint files (best_ckpt/model.pth,
+    which epoch 0 wrote too, or hg_ckpt_1.pth): the run stops with one clear error, every checkpoint on disk
+    is byte for byte what it was, and no partial or temporary file is left."""
+    import builtins
+
     import utils.train as train
 
-    real = train.save_checkpoint
-    calls = []
+    ck = tmp_path / "ck"
+    scores = iter(range(100))
+    monkeypatch.setattr(train, "best_score", lambda summary: float(next(scores)))  # every epoch improves
+    real_open = builtins.open
+    seen: dict = {}
 
-    def flaky(path, payload):
-        calls.append(path)
-        if payload["epoch"] == 1:
-            raise OSError(errno.ENOSPC, f"cannot write {path}: No space left on device")
-        real(path, payload)
+    def opening(file, mode="r", *args, **kwargs):
+        if "w" in mode and "failed" not in seen and isinstance(file, (str, os.PathLike)):
+            path = Path(file)
+            target = "best_ckpt" if path.parent.name == "best_ckpt" else "periodic"
+            if ck in path.parents and ".pth" in path.name and (ck / "hg_ckpt_0.pth").exists() and target == hit:
+                seen["failed"] = path
+                seen["before"] = {p: p.read_bytes() for p in ck.rglob("*") if p.is_file()}
+                return _HalfWrite(real_open(file, mode, *args, **kwargs))
+        return real_open(file, mode, *args, **kwargs)
 
-    monkeypatch.setattr(train, "save_checkpoint", flaky)
+    monkeypatch.setattr(builtins, "open", opening)
     with pytest.raises(OSError, match=r"checkpoint of epoch 1 could not be written .*No space left.*hg_ckpt_0.pth is "
                                       r"intact"):
         _tiny_fit(tmp_path, good_ckpt[1], [])
-    assert read_checkpoint(tmp_path / "ck" / "hg_ckpt_0.pth")["epoch"] == 0
+    monkeypatch.undo()
+    failed, before = seen["failed"], seen["before"]
+    assert failed.parent == (ck / "best_ckpt" if hit == "best_ckpt" else ck)
+    after = {p: p.read_bytes() for p in ck.rglob("*") if p.is_file()}
+    assert after == before  # nothing changed, nothing half-written, no temporary file left behind
+    assert read_checkpoint(ck / "hg_ckpt_0.pth")["epoch"] == 0 and not (ck / "hg_ckpt_1.pth").exists()
+    assert read_checkpoint(ck / "best_ckpt" / "model.pth")["epoch"] == (0 if hit == "best_ckpt" else 1)
 
 
 def test_tensorboard_folder_removed_stops_with_checkpoint(tmp_path, good_ckpt, monkeypatch):
