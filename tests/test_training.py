@@ -180,13 +180,43 @@ def test_cli_checkpoint_errors(tmp_path, capsys):
     assert str(trunc) in _error(["--train", "False", "--ckpt", str(trunc), "--data_dir", str(data)], capsys)
 
 
-def test_gpu_checkpoint_loads_on_cpu(tmp_path):
-    """Tensors are mapped to the CPU whatever device they were saved from."""
+def test_gpu_checkpoint_loads_on_cpu(tmp_path, monkeypatch, capsys):
+    """A checkpoint saved from CUDA tensors (every storage tagged 'cuda:0' in the file, as torch.save writes
+    them on a GPU machine) loads, evaluates and resumes on a machine without CUDA."""
+    import io
+    import zipfile
+
+    import torch.serialization
+
+    from models.hourglass import build_model
+    from utils.checkpoint import load_model_state, save_checkpoint
+
     data = write_dataset(tmp_path / "data", 2, 1, seed=17)
     fit(_cfg(data, tmp_path / "ck", num_epochs=1), set(), show_progress=False)
-    ck = read_checkpoint(tmp_path / "ck" / "best_ckpt" / "model.pth")
+    ck = read_checkpoint(tmp_path / "ck" / "hg_ckpt_0.pth")
     assert all(v.device.type == "cpu" for v in ck["model_state_dict"].values())
-    if torch.cuda.is_available():  # pragma: no cover - only on a GPU machine
+    gpu = tmp_path / "gpu" / "hg_ckpt_0.pth"
+    with monkeypatch.context() as m:
+        m.setattr(torch.serialization, "location_tag", lambda storage: "cuda:0")
+        save_checkpoint(gpu, {k: v for k, v in ck.items() if k != "format_version"})
+    with zipfile.ZipFile(gpu) as z:  # the file really claims CUDA storages
+        pkl = next(n for n in z.namelist() if n.endswith("data.pkl"))
+        assert b"cuda:0" in z.read(pkl)
+    if not torch.cuda.is_available():  # a plain torch.load cannot place them here
+        with pytest.raises(RuntimeError, match="CUDA"):
+            torch.load(io.BytesIO(gpu.read_bytes()), weights_only=True)
+    back = read_checkpoint(gpu)
+    state = back["model_state_dict"]
+    assert all(v.device.type == "cpu" for v in state.values())
+    assert all(torch.equal(state[k], ck["model_state_dict"][k]) for k in ck["model_state_dict"])
+    model = build_model(back["model_config"])
+    load_model_state(model, gpu, state)
+    # the CLI evaluates it, and resumes training from it, on the CPU
+    assert cli.main(["--train", "False", "--ckpt", str(gpu), "--data_dir", str(data), *TINY]) == 0
+    assert " * Recall(%): " in capsys.readouterr().out
+    out = fit(_cfg(data, tmp_path / "gpu", num_epochs=2, ckpt=str(gpu)), {"ckpt"}, show_progress=False)
+    assert [h["epoch"] for h in out["history"]] == [0, 1]
+    if torch.cuda.is_available():  # pragma: no cover - only on a GPU machine: a file torch.save wrote from CUDA
         m = model_from_config(_cfg(data, tmp_path)).cuda()
         torch.save({"model_state_dict": m.state_dict(), "model_config": ck["model_config"]}, tmp_path / "g.pth")
         assert read_checkpoint(tmp_path / "g.pth")["model_state_dict"]["stem_conv.weight"].device.type == "cpu"
