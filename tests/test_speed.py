@@ -1,5 +1,5 @@
-"""The fast paths give the results of the slow ones: torch peaks, bf16 evaluation, folded BatchNorm,
-and metrics at a smaller input size still in cropped-frame pixels."""
+"""The fast paths give the results of the slow ones: torch peaks, folded BatchNorm, and metrics at a
+smaller input size still in cropped-frame pixels (bf16 evaluation: tests/test_training.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ from tests.tiny_data import write_dataset
 from utils.config import Config
 from utils.engine import EvalSettings, peaks_in_image_frame, score_batch
 from utils.metrics import find_peaks, find_peaks_torch, summarize
-from utils.runtime import cpu_has_fast_bf16
 from utils.setup import make_dataset, make_loader
 
 
@@ -55,6 +54,10 @@ def test_torch_peaks_equal_reference_on_hand_built_heatmaps() -> None:
 
 
 def test_folded_batchnorm_gives_the_same_heatmaps() -> None:
+    """The folded copy has no BatchNorm left but each pre-activation block's first, its convolutions differ
+    from the original's, and it gives the original's heatmaps; the original is untouched."""
+    from models.hourglass import Residual
+
     torch.manual_seed(0)
     m = StackedHourglass(stacks=2, features=16).eval()
     for mod in m.modules():  # BatchNorm statistics as after training, not the identity
@@ -63,12 +66,21 @@ def test_folded_batchnorm_gives_the_same_heatmaps() -> None:
             mod.running_var.uniform_(0.5, 2.0)
             mod.weight.data.uniform_(0.5, 1.5)
     x = torch.randn(2, 3, 96, 96)
+    n_bn = sum(isinstance(mod, torch.nn.BatchNorm2d) for mod in m.modules())
+    n_res = sum(isinstance(mod, Residual) for mod in m.modules())
+    before = {k: v.clone() for k, v in m.state_dict().items()}
     with torch.no_grad():
-        for a, b in zip(m(x), fold_batchnorm(m)(x)):
-            torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
+        ref = m(x)
+        folded = fold_batchnorm(m)
+        got = folded(x)
+    assert folded is not m
+    assert sum(isinstance(mod, torch.nn.BatchNorm2d) for mod in folded.modules()) == n_res < n_bn
+    assert not torch.equal(folded.stem_conv.weight, m.stem_conv.weight)  # the stem's BatchNorm is in it now
+    assert all(torch.equal(v, m.state_dict()[k]) for k, v in before.items())
+    for a, b in zip(ref, got):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.skipif(not cpu_has_fast_bf16(), reason="bf16 evaluation is the CPU fast path only with AVX512-BF16/AMX")
 def test_metrics_at_smaller_inputs_are_in_crop_pixels(tmp_path: Path) -> None:
     """Perfect heatmaps (the targets) at input 128 and 256 score the same, with peaks in crop pixels."""
     data = write_dataset(tmp_path / "data", n_train=1, n_val=4, seed=3)
