@@ -368,6 +368,7 @@ def test_bf16_precision_runs_close_to_fp32(ckpt):
     b = CornerDetector.from_checkpoint(ckpt, precision="bf16").detect(depth).heat
     assert b.dtype == torch.float32 and torch.isfinite(b).all()
     assert float((a - b).abs().max()) < 0.05 * float(a.abs().max()) + 1e-3
+    assert not torch.equal(a, b)  # bf16 really ran: not the fp32 model compared with itself
 
 
 @pytest.mark.skipif(not (shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")),
@@ -378,15 +379,25 @@ def test_compiled_network_matches_eager_heatmaps_and_corners(ckpt, tmp_path, mon
     depth = np.full(FRAME_SHAPE, 1.0, np.float32)
     depth[200:300, 250:400] = 0.95
     kw = {"threshold": 1e-3, "min_distance": 19.0}
+    real_compile, compiled = torch.compile, []
+
+    def spy(model, **options):  # the compiled detector must really go through torch.compile
+        compiled.append(model)
+        return real_compile(model, **options)
+
+    monkeypatch.setattr(torch, "compile", spy)
     eager = CornerDetector.from_checkpoint(ckpt, precision="fp32", **kw)
+    assert compiled == []
     comp = CornerDetector.from_checkpoint(ckpt, precision="fp32", compile=True, **kw)
+    assert len(compiled) == 1
     for d in (depth, depth[::-1].copy()):
         a, b = eager.detect(d), comp.detect(d)
         assert b.heat.dtype == torch.float32
         assert float((a.heat - b.heat).abs().max()) < 1e-4
         ca, cb = [c.crop_rc for c in a.corners], [c.crop_rc for c in b.corners]
         assert len(ca) == len(cb) > 0
-        assert np.abs(np.array(ca) - np.array(cb)).max() <= 1
+        # within one input pixel (the corners are in crop pixels: 495 / 64 = 7.7 of them at input 64)
+        assert np.abs(np.array(ca) - np.array(cb)).max() <= 1 / a.prepared.geom.scale + 1e-9
     with pytest.raises(ValueError, match="--compile applies to --backend torch"):
         CornerDetector.from_checkpoint(ckpt, backend="onnx", onnx_path=tmp_path / "x.onnx", compile=True)
 
