@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from data import capture, ingest
+from data.annotate import annotate_rgb, draw_preview
 from data.format import (
-    COLORS,
     DEFAULT_CROP,
     DatasetError,
     read_corners_csv,
@@ -321,7 +321,7 @@ def test_capture_session_saves_pairs_without_overwriting(tmp_path):
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
-    rgb, depth, _labels = frame(0)
+    rgb, depth, labels = frame(0)
     (tmp_path / "image5_rgb.png").write_bytes(b"existing")
     s = capture.CaptureSession(tmp_path)
     assert "no frames" in s.save()
@@ -329,11 +329,21 @@ def test_capture_session_saves_pairs_without_overwriting(tmp_path):
     s.on_rgb(make_msg(ts, 2, 10.1, rgb, "rgb8"))
     assert "not saved" in s.save()
     s.on_rgb(make_msg(ts, 2, 10.005, rgb, "rgb8"))
-    assert "saved image6 (4 corners" in s.save()
-    assert "saved image7" in s.save()
+    assert s.save() == "saved image6 (4 corners: red, green, yellow, blue)"
+    assert s.save() == "saved image7 (4 corners: red, green, yellow, blue)"
     assert (tmp_path / "image5_rgb.png").read_bytes() == b"existing"
     for n in (6, 7):
         assert read_raw_array(tmp_path / f"image{n}_depth.tif").dtype == np.float32
         np.testing.assert_array_equal(read_rgb(tmp_path / f"image{n}_rgb.png", crop=None), rgb)
-        assert (tmp_path / f"image{n}_annotated.png").is_file()
-    assert len(COLORS) == 4
+        # the depth as sent (its 0 = no reading stored as NaN in a float TIFF)
+        np.testing.assert_array_equal(read_raw_array(tmp_path / f"image{n}_depth.tif"),
+                                      np.where(depth > 0, depth, np.nan))
+        # the preview is the annotation of the crop: the four tapes circled at their labelled centroids
+        c = DEFAULT_CROP
+        view = rgb[c.top:c.top + c.height, c.left:c.left + c.width]
+        corners = annotate_rgb(view)
+        np.testing.assert_allclose(corners, labels, atol=1e-9)
+        np.testing.assert_array_equal(read_rgb(tmp_path / f"image{n}_annotated.png", crop=None),
+                                      draw_preview(view, corners))
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["image5_rgb.png"] + [f"image{n}_{k}" for n in (6, 7) for k in ("depth.tif", "rgb.png", "annotated.png")])
