@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import os
 import signal
@@ -119,8 +118,6 @@ def test_corner_folded_under_is_invisible(tmp_path):
 
 
 def test_hsv_annotation_agrees_with_labels():
-    if importlib.util.find_spec("data.annotate") is None:
-        pytest.skip("data.annotate (the capture issue's HSV tool) is not in the tree yet")
     from data.annotate import annotate_rgb
 
     p = _params(num=30)
@@ -150,8 +147,12 @@ def test_sensor_noise_at_one_metre():
     valid = meas > 0
     assert valid.mean() > 0.99
     sd = float(np.std(meas[valid] - 1.0))
-    assert abs(sd - float(axial_sigma(1.0))) <= 0.2 * float(axial_sigma(1.0)), sd
-    assert abs(float(axial_sigma(1.0)) - 0.001884) < 1e-6
+    # Nguyen et al. (2012), Kinect axial noise: 1.2 mm + 1.9 mm * (z - 0.4 m)^2, worked by hand
+    at_1m = 0.0012 + 0.0019 * 0.6 ** 2  # = 1.884 mm
+    at_2m = 0.0012 + 0.0019 * 1.6 ** 2  # = 6.064 mm
+    assert float(axial_sigma(1.0)) == pytest.approx(0.001884, abs=1e-9) == pytest.approx(at_1m)
+    assert float(axial_sigma(2.0)) == pytest.approx(0.006064, abs=1e-9) == pytest.approx(at_2m)
+    assert abs(sd - 0.001884) <= 0.2 * 0.001884, sd  # the simulated noise has that spread
 
 
 def test_missing_readings_are_zero_or_nan(tmp_path):
@@ -236,9 +237,13 @@ def test_get_dataset_refuses_wrong_checksum(tmp_path):
 
 def test_tiny_physics_mesh_settles():
     pytest.importorskip("mujoco")
+    from data.sim_physics import RADIUS, SETTLE_SPEED
     from data.sim_physics import make_state as physics_state
 
     cloth = physics_state("crumple", 0.16, 0.12, 0.02, np.random.default_rng(0), spacing=0.04, timestep=0.02)
     assert cloth.verts.shape == (4, 5, 3)
     assert np.isfinite(cloth.verts).all()
-    assert cloth.verts[..., 2].min() >= 0 and cloth.verts[..., 2].max() < 0.2
+    # settled: every vertex slower than SETTLE_SPEED at the end, and the cloth lies on the table
+    assert cloth.info["max_speed_end"] < SETTLE_SPEED, cloth.info["max_speed_end"]
+    assert RADIUS * 0.5 <= cloth.verts[..., 2].min() <= RADIUS + 0.001
+    assert cloth.verts[..., 2].max() < 0.1
