@@ -93,6 +93,9 @@ def test_tiny_model_learns_its_training_samples(tmp_path, one_thread):
     ref = evaluate(model.to(memory_format=torch.contiguous_format), loader, dev, "fp32", "all", ev,
                    show_progress=False)
     fast = fast_inference_model(model)
+    # the folded bf16 copy, not the trained model again
+    assert fast is not model and fast.stem_conv.weight.dtype == torch.bfloat16
+    assert not isinstance(fast.stem_bn, torch.nn.BatchNorm2d) and isinstance(model.stem_bn, torch.nn.BatchNorm2d)
     for m in (model.to(memory_format=torch.channels_last), fast):
         got = evaluate(m, loader, dev, "bf16", "all", ev, show_progress=False, mem_format=torch.channels_last)
         assert got.summary["precision1"] == ref.summary["precision1"] == 100.0
