@@ -3,7 +3,10 @@
 ``python realtime.py --ckpt CKPT --source SOURCE`` where SOURCE is a folder, ``rosbag:PATH``,
 ``ros`` or ``camera:N``. Each frame gives one JSON line (stdout or ``--jsonl FILE``); the
 picture goes to a window when a display exists, or to ``--video FILE.mp4`` / ``--frames DIR``.
-The crop, input size and channels come from the checkpoint. See docs/realtime.md.
+With ``--source ros --publish`` the detections are also published as ROS messages (the
+node of utils/ros_node.py). The crop, input size and channels come from the checkpoint.
+SIGINT and SIGTERM end the run after the current frame, with the summary line.
+See docs/realtime.md.
 """
 
 from __future__ import annotations
@@ -12,7 +15,9 @@ import argparse
 import json
 import os
 import re
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -65,8 +70,27 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--compile", action="store_true",
                     help="torch backend: torch.compile the folded model (first frame slow, then about 1.5x faster)")
     ap.add_argument("--max_frames", type=int, default=0, help="stop after N frames (0 = whole source)")
-    ap.add_argument("--depth_topic", default=None, help="bag/ROS depth topic (default hw_ then sw_registered)")
-    ap.add_argument("--rgb_topic", default=None, help="bag/ROS RGB topic (default /camera/rgb/image_rect_color)")
+    ap.add_argument("--depth_topic", default=None,
+                    help="depth topic (default: bags hw_registered then sw_registered/image_rect_raw; ros "
+                         "/camera/depth_registered/image_raw, openni2_launch with depth_registration:=true)")
+    ap.add_argument("--rgb_topic", default=None,
+                    help="RGB topic (default: bags /camera/rgb/image_rect_color; ros /camera/rgb/image_raw; "
+                         "ros 'none' subscribes to no RGB)")
+    ros = ap.add_argument_group("ROS node (--source ros)")
+    ros.add_argument("--publish", action="store_true",
+                     help="publish PoseArray, JSON String, MarkerArray and annotated Image per frame")
+    ros.add_argument("--info_topic", default=None,
+                     help="camera_info topic giving the intrinsics (default: the depth topic's, e.g. "
+                          "/camera/depth_registered/camera_info)")
+    ros.add_argument("--camera_timeout", type=float, default=2.0,
+                     help="warn after this many seconds without a depth image (0 = never)")
+    ros.add_argument("--node_name", default="towel_corners", help="ROS node name")
+    ros.add_argument("--poses_topic", default="towel_corners/poses", help="geometry_msgs/PoseArray of grasp points")
+    ros.add_argument("--json_topic", default="towel_corners/json", help="std_msgs/String: the frame's JSON line")
+    ros.add_argument("--markers_topic", default="towel_corners/markers",
+                     help="visualization_msgs/MarkerArray: spheres and labels for rviz")
+    ros.add_argument("--image_topic", default="towel_corners/image",
+                     help="sensor_msgs/Image: heatmap | picture with the corners (rendered only when subscribed)")
     ap.add_argument("--max_dt", type=float, default=1 / 60, help="max depth-RGB time gap, s")
     ap.add_argument("--every", type=int, default=1, help="bags: keep every K-th frame")
     ap.add_argument("--depth_scale", type=float, default=0.01, help="camera:FILE: metres per grey level")
@@ -177,12 +201,47 @@ class Outputs:
 
 
 # --- main -------------------------------------------------------------------------------
+class StopSignal:
+    """SIGINT / SIGTERM set ``signum``: the run ends after the current frame; a second one interrupts at once."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.old: dict = {}
+
+    def __call__(self, signum: int, _frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def __enter__(self) -> StopSignal:
+        if threading.current_thread() is threading.main_thread():
+            self.old = {s: signal.signal(s, self) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self.old.items():
+            signal.signal(s, h)
+
+
 def run(args: argparse.Namespace) -> int:
+    with StopSignal() as stop:
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: StopSignal) -> int:
     from utils.sources import open_source
 
     intr = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     if args.threshold <= 0 or args.max_corners < 1 or args.window < 0:
         raise ValueError("--threshold must be > 0, --max_corners >= 1 and --window >= 0")
+    if args.publish and args.source != "ros":
+        raise ValueError("--publish needs --source ros (it publishes into a running ROS system)")
     if args.display == "on" and not display_available():
         raise ValueError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
                          "use --video FILE.mp4 or --frames DIR")
@@ -199,8 +258,25 @@ def run(args: argparse.Namespace) -> int:
         if det_b.spec != det.spec:
             print(f"note: {args.compare} was trained with other preprocessing ({det_b.spec}); each model gets "
                   f"its own input", file=sys.stderr)
+    ros_kw = {}
+    if args.source == "ros":
+        ros_kw = {"info_topic": args.info_topic, "camera_timeout": args.camera_timeout,
+                  "node_name": args.node_name, "argv": args.ros_argv, "should_stop": lambda: stop.requested}
     src = open_source(args.source, depth_topic=args.depth_topic, rgb_topic=args.rgb_topic, max_dt=args.max_dt,
-                      every=args.every, depth_scale=args.depth_scale)
+                      every=args.every, depth_scale=args.depth_scale, **ros_kw)
+    publisher = None
+    if args.source == "ros":
+        try:
+            client = src.start()
+        except InterruptedError:  # a signal while waiting for the ROS master
+            print(LatencyLog().summary(0.0) + "; " + src.summary(), file=sys.stdout if args.jsonl else sys.stderr)
+            return 128 + (stop.signum or signal.SIGINT)
+        if args.publish:
+            from utils.ros_node import DetectionPublisher
+
+            publisher = DetectionPublisher(client, {"poses": args.poses_topic, "json": args.json_topic,
+                                                    "markers": args.markers_topic, "image": args.image_topic},
+                                           render=lambda d, caption: render(d, None, caption))
     window = args.display == "on" or (args.display == "auto" and display_available())
     outs = Outputs(window, args.video, args.video_fps, args.frames)
     jsonl = open(args.jsonl, "w", encoding="utf-8") if args.jsonl else sys.stdout  # noqa: SIM115
@@ -213,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
     interrupted = False
     try:
         for frame in src:
-            if args.max_frames and n >= args.max_frames:
+            if stop.requested or (args.max_frames and n >= args.max_frames):
                 break
             for d in (det, det_b):
                 if d is not None:
@@ -226,12 +302,14 @@ def run(args: argparse.Namespace) -> int:
                 res_b = det_b.detect(frame.depth_m, frame.rgb)
                 log_b.add(res_b.timings)
                 rec["compare_corners"] = [c.as_dict() for c in res_b.corners]
+            caption = f"frame {n}  {sum(res.timings.values()) * 1000:.0f} ms  {len(res.corners)} corners"
+            if publisher is not None:
+                publisher.publish(frame, res, rec, caption)
             jsonl.write(json.dumps(rec) + "\n")
             jsonl.flush()
             n += 1
             if outs.wanted:
-                total = sum(res.timings.values()) * 1000
-                if not outs.put(render(res, res_b, f"frame {n - 1}  {total:.0f} ms  {len(res.corners)} corners")):
+                if not outs.put(render(res, res_b, caption)):
                     break
     except KeyboardInterrupt:
         interrupted = True
@@ -243,12 +321,20 @@ def run(args: argparse.Namespace) -> int:
             jsonl.close()
     if det_b is not None:
         print(f"compare {det_b.name}: " + log_b.summary(wall), file=summary_to)
-    print(log.summary(wall), file=summary_to)
+    extra = [x.summary() for x in (src, publisher) if hasattr(x, "summary")]
+    print("; ".join([log.summary(wall), *extra]), file=summary_to, flush=True)
+    if stop.requested:
+        return 128 + stop.signum
     return 130 if interrupted else 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from utils.ros_client import strip_ros_args
+
+    full = sys.argv if argv is None else ["realtime.py", *argv]
+    # roslaunch and ros2 launch append remappings and --ros-args: those are for the ROS client, not for argparse
+    args = build_parser().parse_args(strip_ros_args(full[1:]))
+    args.ros_argv = full
     try:
         return run(args)
     except (DatasetError, CheckpointError, ValueError, OSError) as e:
@@ -262,4 +348,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # Everything is written and closed by now. Leave without the interpreter's teardown, which takes up to a
+    # second with torch loaded: roslaunch and systemd wait for this exit after their SIGINT / SIGTERM.
+    import logging
+
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -10,7 +10,6 @@ Turn the folder into samples with ``python -m data.ingest DIR --out data/``.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import re
 import sys
 import threading
@@ -38,14 +37,10 @@ CAPTURE_FILE = re.compile(r"^image(\d+)(?:_[a-z]+)?\.[a-z0-9]+$", re.IGNORECASE)
 
 
 def ros_flavour() -> str | None:
-    """``"rospy"``, ``"rclpy"`` or None, by what is importable (rospy first, as the original used it)."""
-    for name in ("rospy", "rclpy"):
-        try:
-            if importlib.util.find_spec(name) is not None:
-                return name
-        except (ImportError, ValueError):
-            continue
-    return None
+    """``"rospy"``, ``"rclpy"`` or None, by what is importable (see :func:`utils.ros_client.ros_flavour`)."""
+    from utils.ros_client import ros_flavour as find
+
+    return find()
 
 
 def next_index(out: Path) -> int:
@@ -55,11 +50,9 @@ def next_index(out: Path) -> int:
 
 
 def _stamp(msg: Any) -> float:
-    st = msg.header.stamp
-    nsec = getattr(st, "nanosec", None)
-    if nsec is None:  # rospy Time has secs/nsecs
-        return float(st.secs) + float(st.nsecs) * 1e-9
-    return float(st.sec) + float(nsec) * 1e-9
+    from utils.ros_client import stamp_seconds
+
+    return stamp_seconds(msg.header.stamp)
 
 
 class CaptureSession:
@@ -71,14 +64,28 @@ class CaptureSession:
         self.lock = threading.Lock()
         self.depth: Any = None
         self.rgb: Any = None
+        self.announced = False
 
     def on_depth(self, msg: Any) -> None:
         with self.lock:
+            first = self.depth is None
             self.depth = msg
+        if first:
+            self._announce()
 
     def on_rgb(self, msg: Any) -> None:
         with self.lock:
+            first = self.rgb is None
             self.rgb = msg
+        if first:
+            self._announce()
+
+    def _announce(self) -> None:
+        with self.lock:
+            now = self.depth is not None and self.rgb is not None and not self.announced
+            self.announced = self.announced or now
+        if now:  # once, when the second stream starts: from now on Enter can save
+            print("receiving depth and RGB; Enter saves a pair", flush=True)
 
     def save(self) -> str:
         """Save the current pair; return a one-line report of what happened."""
@@ -104,38 +111,36 @@ class CaptureSession:
         return f"saved image{n} ({len(found)} corners: {', '.join(found) or 'none'})"
 
 
-def run_ros(flavour: str, session: CaptureSession, depth_topic: str, rgb_topic: str) -> None:
-    """Subscribe with rospy or rclpy and save a pair at each Enter; 'q' + Enter quits."""
-    if flavour == "rospy":
-        import rospy  # type: ignore[import-not-found]
-        from sensor_msgs.msg import Image  # type: ignore[import-not-found]
+def run_ros(flavour: str, session: CaptureSession, depth_topic: str, rgb_topic: str,
+            argv: list[str] | None = None) -> None:
+    """Subscribe with rospy or rclpy (:mod:`utils.ros_client`) and save a pair at each Enter; q + Enter,
+    end of input, Ctrl-C or SIGTERM quits."""
+    import signal
 
-        rospy.init_node("corner_capture", anonymous=True)
-        rospy.Subscriber(depth_topic, Image, session.on_depth, queue_size=1)
-        rospy.Subscriber(rgb_topic, Image, session.on_rgb, queue_size=1)
-        stop = rospy.signal_shutdown
-    else:
-        import rclpy  # type: ignore[import-not-found]
-        from sensor_msgs.msg import Image  # type: ignore[import-not-found]
+    from utils.ros_client import connect
 
-        rclpy.init()
-        node = rclpy.create_node("corner_capture")
-        node.create_subscription(Image, depth_topic, session.on_depth, 1)
-        node.create_subscription(Image, rgb_topic, session.on_rgb, 1)
-        # rclpy needs a spinning thread; rospy spins its own.
-        threading.Thread(target=rclpy.spin, args=(node,), daemon=True).start()
+    def terminate(_sig: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
 
-        def stop(_reason: str) -> None:
-            rclpy.shutdown()
-    print(f"capturing {depth_topic} + {rgb_topic} into {session.out}; Enter saves, q + Enter quits")
+    old = signal.signal(signal.SIGTERM, terminate)
+    client = None
     try:
+        client = connect(flavour, "corner_capture", argv,
+                         **({"log": lambda s: print(s, file=sys.stderr, flush=True)} if flavour == "rospy" else {}))
+        Image = client.sensor_msgs.Image
+        client.subscribe(depth_topic, Image, session.on_depth, queue=1)
+        client.subscribe(rgb_topic, Image, session.on_rgb, queue=1)
+        print(f"capturing {depth_topic} + {rgb_topic} into {session.out}; Enter saves, q + Enter quits", flush=True)
         for line in sys.stdin:
             if line.strip().lower() == "q":
                 break
-            print(session.save())
+            print(session.save(), flush=True)
     except KeyboardInterrupt:
         pass
-    stop("done")
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        if client is not None:
+            client.shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,12 +150,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depth_topic", default=HW_DEPTH_TOPIC, help="depth topic (default hw_registered)")
     ap.add_argument("--rgb_topic", default=RGB_TOPIC, help="RGB topic")
     ap.add_argument("--max_dt", type=float, default=1 / 60, help="max depth-RGB time gap in s")
-    args = ap.parse_args(argv)
+    from utils.ros_client import strip_ros_args
+
+    args = ap.parse_args(strip_ros_args(sys.argv[1:] if argv is None else argv))
     flavour = ros_flavour()
     if flavour is None:
         print(f"error: {NO_ROS}", file=sys.stderr)
         return 2
-    run_ros(flavour, CaptureSession(args.out, args.max_dt), args.depth_topic, args.rgb_topic)
+    run_ros(flavour, CaptureSession(args.out, args.max_dt), args.depth_topic, args.rgb_topic,
+            argv=None if argv is None else ["data.capture", *argv])
     return 0
 
 

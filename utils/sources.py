@@ -9,9 +9,7 @@ Every source yields :class:`Frame` objects in one form: depth in metres (float32
 
 from __future__ import annotations
 
-import queue
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -23,7 +21,6 @@ import numpy as np
 from data.format import DEPTH_SUFFIXES, DatasetError, depth_to_metres, natural_key, read_raw_array, read_rgb
 
 SPLIT_DIRS = ("train_dataset", "val_dataset")
-CAMERA_INFO_TOPIC = "/camera/rgb/camera_info"
 NO_OPENNI = ("camera:N needs OpenCV built with the OpenNI2 backend (this build has none: "
              "cv2.videoio_registry.hasBackend(cv2.CAP_OPENNI2) is False). Build opencv with "
              "-DWITH_OPENNI2=ON, or run the camera driver under ROS and use --source ros, or record a bag "
@@ -41,6 +38,7 @@ class Frame:
     depth_m: np.ndarray  # float32 metres, 0 = no reading
     rgb: np.ndarray | None = None  # uint8 HxWx3 RGB registered to the depth
     name: str = ""
+    header: Any = None  # live ROS: the depth message's header (stamp, frame_id), copied into the outputs
 
 
 class Source:
@@ -146,84 +144,7 @@ class BagSource(Source):
 
 
 # --- live ROS ------------------------------------------------------------------------
-class RosSource(Source):
-    """Live topics through rospy (ROS 1) or rclpy (ROS 2): the latest depth with the nearest RGB."""
-
-    def __init__(self, flavour: str, depth_topic: str | None, rgb_topic: str | None, max_dt: float = 1 / 60,
-                 info_topic: str = CAMERA_INFO_TOPIC):
-        from data.rosbag_io import HW_DEPTH_TOPIC, RGB_TOPIC
-
-        self.flavour, self.max_dt = flavour, max_dt
-        self.depth_topic, self.rgb_topic = depth_topic or HW_DEPTH_TOPIC, rgb_topic or RGB_TOPIC
-        self.info_topic = info_topic
-        self.frames: queue.Queue = queue.Queue(maxsize=1)  # only the newest frame matters live
-        self.rgb: Any = None
-        self.lock = threading.Lock()
-        self.stop = lambda: None
-        self.description = f"ROS ({flavour}) {self.depth_topic} + {self.rgb_topic}"
-
-    def on_rgb(self, msg: Any) -> None:
-        with self.lock:
-            self.rgb = msg
-
-    def on_info(self, msg: Any) -> None:
-        k = np.asarray(getattr(msg, "k", None) if hasattr(msg, "k") else msg.K, dtype=float).ravel()
-        if k.size == 9 and k[0] > 0 and k[4] > 0:
-            self.intrinsics = (float(k[0]), float(k[4]), float(k[2]), float(k[5]))
-
-    def on_depth(self, msg: Any) -> None:
-        with self.lock:
-            cmsg = self.rgb
-        try:  # drop the older unprocessed frame: latency matters more than completeness
-            self.frames.get_nowait()
-        except queue.Empty:
-            pass
-        self.frames.put_nowait((msg, cmsg))
-
-    def start(self) -> None:
-        if self.flavour == "rospy":
-            import rospy  # type: ignore[import-not-found]
-            from sensor_msgs.msg import CameraInfo, Image  # type: ignore[import-not-found]
-
-            rospy.init_node("corner_realtime", anonymous=True)
-            rospy.Subscriber(self.depth_topic, Image, self.on_depth, queue_size=1)
-            rospy.Subscriber(self.rgb_topic, Image, self.on_rgb, queue_size=1)
-            rospy.Subscriber(self.info_topic, CameraInfo, self.on_info, queue_size=1)
-            self.stop = lambda: rospy.signal_shutdown("done")
-        else:
-            import rclpy  # type: ignore[import-not-found]
-            from sensor_msgs.msg import CameraInfo, Image  # type: ignore[import-not-found]
-
-            rclpy.init()
-            node = rclpy.create_node("corner_realtime")
-            node.create_subscription(Image, self.depth_topic, self.on_depth, 1)
-            node.create_subscription(Image, self.rgb_topic, self.on_rgb, 1)
-            node.create_subscription(CameraInfo, self.info_topic, self.on_info, 1)
-            threading.Thread(target=rclpy.spin, args=(node,), daemon=True).start()  # rclpy does not self-spin
-            self.stop = rclpy.shutdown
-
-    def __iter__(self) -> Iterator[Frame]:
-        from data.capture import _stamp
-        from data.rosbag_io import decode_image
-
-        self.start()
-        i = 0
-        while True:
-            try:
-                dmsg, cmsg = self.frames.get(timeout=0.5)  # a timeout keeps Ctrl-C responsive
-            except queue.Empty:
-                continue
-            t = _stamp(dmsg)
-            depth = depth_to_metres(decode_image(dmsg), self.depth_topic)
-            rgb = None
-            if cmsg is not None and abs(_stamp(cmsg) - t) <= self.max_dt:
-                rgb = decode_image(cmsg)
-                rgb = np.repeat(rgb[:, :, None], 3, axis=2) if rgb.ndim == 2 else rgb
-            yield Frame(i, t, depth, rgb, f"ros#{i}")
-            i += 1
-
-    def close(self) -> None:
-        self.stop()
+# RosSource lives in utils/ros_node.py (with the publisher of --publish); open_source imports it on demand.
 
 
 # --- cameras -----------------------------------------------------------------------------
@@ -309,8 +230,11 @@ class CameraSource(Source):
 
 # --- parsing --source -------------------------------------------------------------------
 def open_source(spec: str, *, depth_topic: str | None = None, rgb_topic: str | None = None,
-                max_dt: float = 1 / 60, every: int = 1, depth_scale: float = 0.01) -> Source:
-    """Source from a ``--source`` value (see the module docstring)."""
+                max_dt: float = 1 / 60, every: int = 1, depth_scale: float = 0.01, **ros_kw: Any) -> Source:
+    """Source from a ``--source`` value (see the module docstring).
+
+    ``ros_kw`` (info_topic, camera_timeout, node_name, argv, should_stop) go to :class:`utils.ros_node.RosSource`.
+    """
     if spec.startswith("rosbag:"):
         return BagSource(spec[len("rosbag:"):], depth_topic, rgb_topic, max_dt, every)
     if spec == "ros":
@@ -321,7 +245,9 @@ def open_source(spec: str, *, depth_topic: str | None = None, rgb_topic: str | N
             raise SourceError("--source ros needs ROS: neither rospy (ROS 1) nor rclpy (ROS 2) is importable. "
                               "Source your ROS setup (e.g. `source /opt/ros/humble/setup.bash`) and retry, or "
                               "record a bag and replay it with --source rosbag:PATH.")
-        return RosSource(flavour, depth_topic, rgb_topic, max_dt)
+        from utils.ros_node import RosSource
+
+        return RosSource(flavour, depth_topic, rgb_topic, max_dt, **ros_kw)
     if spec.startswith("camera:"):
         return CameraSource.open(spec[len("camera:"):], depth_scale)
     return FolderSource(spec)

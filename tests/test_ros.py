@@ -1,0 +1,422 @@
+"""The ROS node against a live ROS 1 master: realtime.py --source ros --publish, data.capture, the launch file.
+
+A module fixture starts ``roscore`` on a free port (ROS_MASTER_URI and ROS_HOME are set for the processes
+of these tests only). ``tests/ros_peer.py`` plays the camera (frames of a tiny generated dataset, with
+camera_info) and records what the node publishes; the node runs as a subprocess. Everything waits for
+conditions (a line, a connection, a message count) with timeouts. Without ROS 1 (rospy, the message
+packages and roscore) the live tests are skipped with the reason; the pure helpers are tested anyway.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import xmlrpc.client
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data.format import CROP_SHAPE, FRAME_SHAPE, read_raw_array, read_rgb
+from tests.test_realtime import tiny_checkpoint
+from tests.tiny_data import write_dataset
+from utils.ros_client import strip_ros_args
+from utils.ros_node import FrameSlot, info_topic_for
+
+ROOT = Path(__file__).resolve().parents[1]
+INTR = (525.0, 523.0, 318.0, 242.0)  # not the Xtion defaults: the node must take them from camera_info
+INTR_S = ",".join(str(v) for v in INTR)
+TIMEOUT = 90.0  # generous: a node's start imports torch, slow on a busy CI machine
+NUM = r"(?:[\d.]+|nan)"  # a summary of 0 frames has nan percentiles
+SUMMARY = re.compile(rf"^(\d+) frames; .*; total p50 {NUM} ms p95 {NUM} ms; [\d.]+ fps; dropped (\d+) of (\d+) "
+                     rf"received(?:; stamp to PoseArray p50 ({NUM}) ms p95 ({NUM}) ms)?$")
+
+
+def _ros1_missing() -> str | None:
+    """Why the live tests cannot run here, or None. Checked in a subprocess: this process's sys.path stays as is."""
+    if shutil.which("roscore") is None:
+        return ("ROS 1 not installed: no roscore on PATH (as root: apt-get install ros-core python3-rospy "
+                "python3-sensor-msgs python3-geometry-msgs python3-visualization-msgs)")
+    code = ("from utils.ros_client import ros_flavour; f = ros_flavour(); assert f == 'rospy', f; "
+            "import rospy, sensor_msgs.msg, geometry_msgs.msg, std_msgs.msg, visualization_msgs.msg")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    if r.returncode:
+        why = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"
+        return f"ROS 1 Python packages not importable: {why}"
+    return None
+
+
+_MISSING = _ros1_missing()
+needs_ros = pytest.mark.skipif(_MISSING is not None, reason=str(_MISSING))
+
+
+# --- pure helpers (no ROS needed) ----------------------------------------------------------
+def test_strip_ros_args():
+    argv = ["--ckpt", "m.pth", "/camera/x:=/y", "__name:=node", "__log:=/tmp/l.log", "--source", "ros",
+            "--ros-args", "-r", "a:=b", "-p", "x:=1", "--", "--publish"]
+    assert strip_ros_args(argv) == ["--ckpt", "m.pth", "--source", "ros", "--publish"]
+    assert strip_ros_args(["--ros-args", "-r", "a:=b"]) == []
+
+
+def test_info_topic_is_the_image_topics_sibling():
+    assert info_topic_for("/camera/depth_registered/image_raw") == "/camera/depth_registered/camera_info"
+    assert info_topic_for("/camera/depth/image_raw") == "/camera/depth/camera_info"
+
+
+def test_frame_slot_latest_wins_and_counts_drops():
+    slot = FrameSlot()
+    assert slot.take(0.0) is None
+    for i in range(5):
+        slot.put(i)
+    assert slot.take(0.0) == 4 and (slot.received, slot.dropped) == (5, 4)
+    got = []
+    t = threading.Thread(target=lambda: got.append(slot.take(30.0)))
+    t.start()
+    slot.put("late")  # a waiting take wakes on put, without polling
+    t.join(30.0)
+    assert got == ["late"] and slot.dropped == 4
+
+
+# --- processes ------------------------------------------------------------------------------
+class Proc:
+    """A subprocess whose stdout and stderr lines are collected by threads, to wait on."""
+
+    def __init__(self, cmd: list[str], env: dict, stdin: bool = False, cwd: Path = ROOT):
+        self.p = subprocess.Popen(cmd, cwd=cwd, env=env, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
+                                  start_new_session=True)
+        self.lines: dict[str, list[str]] = {"out": [], "err": []}
+        self.cond = threading.Condition()
+        self.threads = [threading.Thread(target=self._read, args=(k, s), daemon=True)
+                        for k, s in (("out", self.p.stdout), ("err", self.p.stderr))]
+        for t in self.threads:
+            t.start()
+
+    def _read(self, key: str, stream) -> None:
+        for line in stream:
+            with self.cond:
+                self.lines[key].append(line.rstrip("\n"))
+                self.cond.notify_all()
+        with self.cond:
+            self.cond.notify_all()
+
+    def wait_line(self, pattern: str, key: str = "err", count: int = 1, timeout: float = TIMEOUT) -> str:
+        rx = re.compile(pattern)
+
+        def found():
+            hits = [ln for ln in self.lines[key] if rx.search(ln)]
+            return hits[count - 1] if len(hits) >= count else None
+
+        with self.cond:
+            ok = self.cond.wait_for(lambda: found() is not None or self.p.poll() is not None, timeout)
+            hit = found()
+        assert hit is not None, (f"no line {pattern!r} (x{count}) on std{key} within {timeout} s (ok {ok}); "
+                                 f"exit {self.p.poll()}; stderr:\n" + "\n".join(self.lines["err"][-30:]))
+        return hit
+
+    def cpu_s(self) -> float:
+        f = Path(f"/proc/{self.p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+    def finish(self, timeout: float = 30.0) -> int:
+        rc = self.p.wait(timeout)
+        for t in self.threads:
+            t.join(timeout)
+        return rc
+
+    def kill(self) -> None:
+        if self.p.poll() is None:
+            os.killpg(self.p.pid, signal.SIGKILL)  # our own session: the process and nothing else
+            self.p.wait(30)
+
+
+class Peer(Proc):
+    """tests/ros_peer.py: the camera and the recorder, one JSON command per line."""
+
+    def __init__(self, env: dict, data: Path, topics: dict[str, str], out_ns: str = ""):
+        cmd = [sys.executable, "-m", "tests.ros_peer", "--dir", str(data), "--depth_topic", topics["depth"],
+               "--rgb_topic", topics["rgb"], "--info_topic", topics["info"], "--intrinsics", INTR_S,
+               "--out_ns", out_ns]
+        super().__init__(cmd, env, stdin=True)
+        self.answered = 0
+        assert json.loads(self.wait_line(r"^\{", key="out"))["ready"]
+
+    def ask(self, timeout: float = TIMEOUT, **cmd) -> dict:
+        self.p.stdin.write(json.dumps(cmd) + "\n")
+        self.p.stdin.flush()
+        self.answered += 1
+        return json.loads(self.wait_line(r"^\{", key="out", count=self.answered + 1, timeout=timeout))
+
+    def close(self) -> None:
+        if self.p.poll() is None:
+            self.p.stdin.write(json.dumps({"cmd": "quit"}) + "\n")
+            self.p.stdin.flush()
+            try:
+                self.finish(30)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _master_up(uri: str) -> bool:
+    try:
+        return xmlrpc.client.ServerProxy(uri).getPid("/test")[0] == 1
+    except OSError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def ros_env(tmp_path_factory):
+    """A running roscore on a free port; the environment for processes that use it (ours is left alone)."""
+    home = tmp_path_factory.mktemp("ros_home")
+    port = _free_port()
+    env = {**os.environ, "ROS_MASTER_URI": f"http://localhost:{port}", "ROS_HOME": str(home),
+           "ROS_LOG_DIR": str(home / "log"), "ROS_HOSTNAME": "localhost", "PYTHONUNBUFFERED": "1"}
+    env.pop("ROS_IP", None)
+    with open(home / "roscore.log", "w") as log:
+        core = subprocess.Popen(["roscore", "-p", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        end = time.monotonic() + 60
+        while not _master_up(env["ROS_MASTER_URI"]):
+            assert core.poll() is None and time.monotonic() < end, (home / "roscore.log").read_text()
+            time.sleep(0.1)  # polls a condition: the master answers
+        yield env
+    finally:
+        os.killpg(core.pid, signal.SIGINT)  # roscore stops rosmaster and rosout, its children
+        try:
+            core.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(core.pid, signal.SIGKILL)
+            core.wait(20)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    return tiny_checkpoint(tmp_path_factory.mktemp("ros_ckpt") / "tiny.pth")
+
+
+@pytest.fixture(scope="module")
+def frames_dir(tmp_path_factory) -> Path:
+    """Six full 480x640 frames (uint16 mm depth + RGB), as an Xtion gives them."""
+    return write_dataset(tmp_path_factory.mktemp("ros_data"), n_train=0, n_val=6, shape=FRAME_SHAPE) / "val_dataset"
+
+
+@pytest.fixture(scope="module")
+def reference(ckpt, frames_dir, ros_env) -> list[dict]:
+    """What ``--source DIR`` gives for the same frames (with the camera_info's intrinsics)."""
+    r = subprocess.run([sys.executable, "realtime.py", "--ckpt", str(ckpt), "--source", str(frames_dir),
+                        "--threshold", "0.01", "--intrinsics", INTR_S, "--display", "off"],
+                       cwd=ROOT, env=ros_env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines()]
+    assert len(lines) == 6 and any(x["corners"] for x in lines)
+    return lines
+
+
+def topics(ns: str) -> dict[str, str]:
+    return {"depth": f"/{ns}/depth_registered/image_raw", "rgb": f"/{ns}/rgb/image_raw",
+            "info": f"/{ns}/depth_registered/camera_info"}
+
+
+def node_cmd(ckpt: Path, ns: str, *extra: str) -> list[str]:
+    t = topics(ns)
+    return [sys.executable, "realtime.py", "--ckpt", str(ckpt), "--source", "ros", "--display", "off",
+            "--threshold", "0.01", "--depth_topic", t["depth"], "--rgb_topic", t["rgb"],
+            "--node_name", f"corners_{ns}", *extra]
+
+
+def reprojected(xyz: list[float]) -> tuple[float, float]:
+    fx, fy, cx, cy = INTR
+    x, y, z = xyz
+    return (y * fy / z + cy, x * fx / z + cx)  # (row, col) in the full frame
+
+
+def assert_matches(poses: dict, ref: dict) -> None:
+    want = [c for c in ref["corners"] if c["xyz_m"] is not None]
+    assert len(poses["xyz"]) == len(want), (poses, ref)
+    for xyz, c in zip(poses["xyz"], want):  # ranked by score, as the JSON line
+        assert np.allclose(reprojected(xyz), c["frame_rc"], atol=1.0), (xyz, c)
+        assert xyz[2] == pytest.approx(c["depth_m"], abs=1e-4)
+
+
+# --- the node -----------------------------------------------------------------------------------
+@needs_ros
+def test_node_publishes_the_corners_of_the_folder_run(ros_env, ckpt, frames_dir, reference):
+    ns = "cam_a"
+    out_ns = f"/corners_{ns}"
+    node = Proc(node_cmd(ckpt, ns, "--publish", "--poses_topic", f"{out_ns}/poses", "--json_topic", f"{out_ns}/json",
+                         "--markers_topic", f"{out_ns}/markers", "--image_topic", f"{out_ns}/image"), ros_env)
+    peer = None
+    try:
+        peer = Peer(ros_env, frames_dir, topics(ns), out_ns=out_ns)
+        assert peer.ask(cmd="wait_links", timeout=TIMEOUT)["ok"]
+        node.wait_line(r"^camera_info from .*fx 525 fy 523 cx 318 cy 242 \(640x480\)")  # latched, before any frame
+        stamps: dict[float, int] = {}
+        # one frame at a time, each awaited: none is dropped; frames 1, 3, 5 come without RGB
+        for i in range(6):
+            stamps[peer.ask(cmd="publish", i=i, rgb=i % 2 == 0)["stamp"]] = i
+            assert peer.ask(cmd="wait", kind="poses", n=i + 1)["ok"]
+        # a burst, faster than the node: the latest frame wins, the others are dropped (and counted)
+        burst = 12
+        b = peer.ask(cmd="burst", n=burst)
+        stamps.update(zip(b["stamps"], b["frames"]))
+        last = b["stamps"][-1]
+        got = peer.ask(cmd="dump")
+        end = time.monotonic() + TIMEOUT
+        while last not in [p["stamp"] for p in got["poses"]]:  # the burst's last frame is always processed
+            assert time.monotonic() < end, "the burst's last frame was never published"
+            assert peer.ask(cmd="wait", kind="poses", n=len(got["poses"]) + 1)["ok"]
+            got = peer.ask(cmd="dump")
+        assert peer.ask(cmd="wait", kind="json", n=len(got["poses"]))["ok"]
+        assert peer.ask(cmd="wait", kind="markers", n=len(got["poses"]))["ok"]
+        got = peer.ask(cmd="dump")
+        node.p.send_signal(signal.SIGINT)
+        assert node.finish() == 130
+    finally:
+        if peer is not None:
+            peer.close()
+        node.kill()
+    poses = got["poses"]
+    assert [stamps[p["stamp"]] for p in poses[:6]] == list(range(6))
+    for p in poses:  # every published frame, burst included
+        assert p["frame_id"] == "camera_rgb_optical_frame"
+        assert all(q == [0.0, 0.0, 0.0, 1.0] for q in p["quat"])
+        assert_matches(p, reference[stamps[p["stamp"]]])
+    # the JSON String is the JSON line of realtime.py: same schema, same corners, the stamp as t
+    by_t = {round(j["t"], 6): j for j in got["json"]}
+    for p in poses:
+        j = by_t[round(p["stamp"], 6)]
+        assert set(j) == {"frame", "t", "corners"}
+        assert j["corners"] == reference[stamps[p["stamp"]]]["corners"]
+    for m in got["markers"]:  # clear the last frame's markers, then a sphere and a label per grasp point
+        assert m["actions"][0] == 3 and all(t in (2, 9) for t in m["types"][1:])
+    assert [m["xyz"] for m in got["markers"]] == [p["xyz"] for p in poses]
+    assert got["image"] and all(im["encoding"] == "rgb8" and im["shape"] == [CROP_SHAPE[0], 2 * 495 + 4]
+                                and im["bytes"] == im["shape"][0] * im["shape"][1] * 3 for im in got["image"])
+    # the final line: frames processed, dropped of received, stamp-to-PoseArray latency
+    m = SUMMARY.match(node.lines["err"][-1])
+    assert m, node.lines["err"][-1]
+    processed, dropped, received = int(m.group(1)), int(m.group(2)), int(m.group(3))
+    assert processed == len(poses) and received == 6 + burst and processed + dropped == received
+    assert dropped > 0 and m.group(4) not in (None, "nan")
+
+
+@needs_ros
+def test_stopped_camera_warns_waits_idle_and_sigterm_exits_within_a_second(ros_env, ckpt, frames_dir):
+    ns = "cam_b"
+    node = Proc(node_cmd(ckpt, ns, "--publish", "--camera_timeout", "1.0"), ros_env)
+    peer = None
+    try:
+        peer = Peer(ros_env, frames_dir, topics(ns))
+        assert peer.ask(cmd="wait_links", timeout=TIMEOUT)["ok"]
+        node.wait_line(r"^camera_info from")
+        peer.ask(cmd="publish", i=0)
+        peer.ask(cmd="publish", i=1)
+        peer.close()  # the camera stops
+        node.wait_line(r"^warning: no new depth image on /cam_b/depth_registered/image_raw for 1\.\d s")
+        c0, t0 = node.cpu_s(), time.monotonic()
+        node.wait_line(r"^warning: no new depth image on /cam_b/depth_registered/image_raw", count=3)
+        c1, t1 = node.cpu_s(), time.monotonic()
+        assert t1 - t0 >= 1.5 and (c1 - c0) / (t1 - t0) < 0.05, f"{c1 - c0:.3f} s CPU in {t1 - t0:.2f} s of waiting"
+        t_sig = time.monotonic()
+        node.p.send_signal(signal.SIGTERM)
+        rc = node.p.wait(10)
+        took = time.monotonic() - t_sig
+    finally:
+        if peer is not None:
+            peer.close()
+        node.kill()
+    node.finish()
+    assert rc == 128 + signal.SIGTERM and took < 1.0, f"exit {rc} after {took:.2f} s"
+    m = SUMMARY.match(node.lines["err"][-1])
+    assert m and m.group(3) == "2" and int(m.group(1)) + int(m.group(2)) == 2, node.lines["err"][-1]
+
+
+@needs_ros
+def test_without_a_master_the_node_warns_and_sigint_exits(ros_env, ckpt):
+    env = {**ros_env, "ROS_MASTER_URI": f"http://localhost:{_free_port()}"}  # nothing listens there
+    node = Proc(node_cmd(ckpt, "cam_c", "--camera_timeout", "0.5"), env)
+    try:
+        node.wait_line(r"^warning: no ROS master at http://localhost:\d+ .*waiting for it")
+        t_sig = time.monotonic()
+        node.p.send_signal(signal.SIGINT)
+        rc = node.p.wait(10)
+        took = time.monotonic() - t_sig
+    finally:
+        node.kill()
+    node.finish()
+    assert rc == 130 and took < 1.0, f"exit {rc} after {took:.2f} s"
+    assert SUMMARY.match(node.lines["err"][-1]), node.lines["err"][-1]
+
+
+@needs_ros
+def test_launch_file_starts_the_node(ros_env, ckpt, frames_dir):
+    ns = "cam_d"
+    env = {**ros_env, "ROS_PACKAGE_PATH": str(ROOT / "utils" / "ros_launch")}
+    launch = Proc(["roslaunch", "towel_corners", "towel_corners.launch", f"ckpt:={ckpt}", f"python:={sys.executable}",
+                   f"camera:={ns}", "threshold:=0.01"], env)
+    peer = None
+    try:
+        peer = Peer(ros_env, frames_dir, topics(ns), out_ns="/towel_corners")
+        assert peer.ask(cmd="wait_links", timeout=TIMEOUT)["ok"]
+        launch.wait_line(r"camera_info from", key="err")
+        peer.ask(cmd="publish", i=2)
+        assert peer.ask(cmd="wait", kind="poses", n=1)["ok"]
+        launch.p.send_signal(signal.SIGINT)  # roslaunch passes it on to the node
+        assert launch.finish(60) == 0
+    finally:
+        if peer is not None:
+            peer.close()
+        launch.kill()
+    out = launch.lines["out"] + launch.lines["err"]
+    assert any(SUMMARY.match(ln) for ln in out), "\n".join(out[-20:])
+
+
+# --- data.capture ----------------------------------------------------------------------------------
+@needs_ros
+def test_capture_saves_pairs_on_request_without_overwriting(ros_env, frames_dir, tmp_path):
+    ns = "cam_e"
+    t = topics(ns)
+    out = tmp_path / "captures"
+    out.mkdir()
+    (out / "image0_rgb.png").write_bytes(b"existing")
+    cap = Proc([sys.executable, "-m", "data.capture", "--out", str(out), "--depth_topic", t["depth"],
+                "--rgb_topic", t["rgb"]], ros_env, stdin=True)
+    peer = None
+    try:
+        peer = Peer(ros_env, frames_dir, t)
+        assert peer.ask(cmd="wait_links", no_info=True, timeout=TIMEOUT)["ok"]
+        peer.ask(cmd="publish", i=3)
+        cap.wait_line(r"^receiving depth and RGB", key="out")
+        for n in (1, 2):
+            cap.p.stdin.write("\n")
+            cap.p.stdin.flush()
+            cap.wait_line(rf"^saved image{n} \(", key="out")
+        cap.p.stdin.write("q\n")
+        cap.p.stdin.flush()
+        assert cap.finish(60) == 0
+    finally:
+        if peer is not None:
+            peer.close()
+        cap.kill()
+    assert (out / "image0_rgb.png").read_bytes() == b"existing"
+    want_depth = read_raw_array(frames_dir / "image3.tif")
+    want_rgb = read_rgb(frames_dir / "image3.png", crop=None)
+    for n in (1, 2):
+        np.testing.assert_array_equal(read_raw_array(out / f"image{n}_depth.tif"), want_depth)
+        np.testing.assert_array_equal(read_rgb(out / f"image{n}_rgb.png", crop=None), want_rgb)
+        assert (out / f"image{n}_annotated.png").is_file()

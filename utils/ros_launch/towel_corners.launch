@@ -1,0 +1,29 @@
+<?xml version="1.0"?>
+<!-- ROS 1: the towel corner detector on an Xtion's topics (openni2_launch), publishing grasp points.
+
+  ROS_PACKAGE_PATH=$PWD/utils/ros_launch:$ROS_PACKAGE_PATH roslaunch towel_corners towel_corners.launch
+  ... start_camera:=true       also start the Xtion (needs the openni2_launch package)
+  ... camera:=xtion            the camera's namespace (topics /xtion/depth_registered/image_raw, ...)
+  ... python:=/path/to/venv/bin/python   the Python that has the project's requirements
+-->
+<launch>
+  <arg name="ckpt" default="$(dirname)/../../checkpoints/best_ckpt/model.pth" />
+  <arg name="python" default="python3" />
+  <arg name="camera" default="camera" />
+  <arg name="start_camera" default="false" />
+  <arg name="threshold" default="0.3" />
+  <arg name="camera_timeout" default="2.0" />
+  <arg name="extra" default="" doc="more realtime.py flags, e.g. '--compile' or '--rgb_topic none'" />
+
+  <include if="$(arg start_camera)" file="$(find openni2_launch)/launch/openni2.launch">
+    <arg name="camera" value="$(arg camera)" />
+    <arg name="depth_registration" value="true" />
+  </include>
+
+  <!-- realtime.py is no catkin script: the package's towel_corners_node runs it with $(arg python) -->
+  <node pkg="towel_corners" type="towel_corners_node" name="towel_corners" output="screen" required="true"
+        launch-prefix="$(arg python)"
+        args="--ckpt $(arg ckpt) --source ros --publish --display off --jsonl /dev/null
+              --depth_topic /$(arg camera)/depth_registered/image_raw --rgb_topic /$(arg camera)/rgb/image_raw
+              --threshold $(arg threshold) --camera_timeout $(arg camera_timeout) $(arg extra)" />
+</launch>
