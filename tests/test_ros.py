@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 import xmlrpc.client
 from pathlib import Path
 
@@ -420,3 +421,151 @@ def test_capture_saves_pairs_on_request_without_overwriting(ros_env, frames_dir,
         np.testing.assert_array_equal(read_raw_array(out / f"image{n}_depth.tif"), want_depth)
         np.testing.assert_array_equal(read_rgb(out / f"image{n}_rgb.png", crop=None), want_rgb)
         assert (out / f"image{n}_annotated.png").is_file()
+
+
+# --- the rclpy path, against a stand-in (ROS 2 is not installable here) ---------------------------------
+def _fake_ros2(monkeypatch) -> dict:
+    """Just enough of rclpy, builtin_interfaces and the message packages (ROS 2 field names) to drive the
+    rclpy code path of utils/ros_client.py; records what the node subscribes and publishes."""
+    rec: dict = {"subs": {}, "pubs": {}, "init": None, "shutdown": False}
+
+    def mod(name: str, **attrs):
+        m = types.ModuleType(name)
+        m.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, m)
+        return m
+
+    class Msg:
+        fields: dict = {}
+
+        def __init__(self, **kw):
+            for k, v in {**self.fields, **kw}.items():
+                setattr(self, k, v() if callable(v) else v)
+
+    def msg_class(name: str, **fields):
+        return type(name, (Msg,), {"fields": fields})
+
+    Time = msg_class("Time", sec=0, nanosec=0)
+    Duration = msg_class("Duration", sec=0, nanosec=0)
+    Header = msg_class("Header", stamp=Time, frame_id="")
+    Point = msg_class("Point", x=0.0, y=0.0, z=0.0)
+    Quat = msg_class("Quaternion", x=0.0, y=0.0, z=0.0, w=0.0)
+    Pose = msg_class("Pose", position=Point, orientation=Quat)
+    Vec = msg_class("Vector3", x=0.0, y=0.0, z=0.0)
+    Color = msg_class("ColorRGBA", r=0.0, g=0.0, b=0.0, a=0.0)
+    Marker = msg_class("Marker", header=Header, ns="", id=0, type=0, action=0, pose=Pose, scale=Vec, color=Color,
+                       lifetime=Duration, text="")
+    Marker.ADD, Marker.DELETEALL, Marker.SPHERE, Marker.TEXT_VIEW_FACING = 0, 3, 2, 9
+    for name, attrs in {
+        "builtin_interfaces": {}, "builtin_interfaces.msg": {"Time": Time, "Duration": Duration},
+        "std_msgs": {}, "std_msgs.msg": {"Header": Header, "String": msg_class("String", data="")},
+        "geometry_msgs": {}, "geometry_msgs.msg": {"Pose": Pose, "PoseArray": msg_class("PoseArray", header=Header,
+                                                                                        poses=list)},
+        "visualization_msgs": {}, "visualization_msgs.msg": {"Marker": Marker,
+                                                             "MarkerArray": msg_class("MarkerArray", markers=list)},
+        "sensor_msgs": {}, "sensor_msgs.msg": {
+            "Image": msg_class("Image", header=Header, height=0, width=0, encoding="", is_bigendian=0, step=0,
+                               data=list),
+            "CameraInfo": msg_class("CameraInfo", header=Header, height=0, width=0, k=lambda: [0.0] * 9)},
+    }.items():
+        m = mod(name, **attrs)
+        if "." in name:
+            sys.modules[name.split(".")[0]].msg = m
+
+    class Pub:
+        def __init__(self, topic, qos):
+            self.topic, self.qos, self.sent = topic, qos, []
+
+        def publish(self, msg):
+            self.sent.append(msg)
+
+        def get_subscription_count(self):
+            return 1
+
+    class Node:
+        def __init__(self, name):
+            self.name = name
+
+        def create_subscription(self, cls, topic, cb, qos):
+            rec["subs"][topic] = (cls, cb, qos)
+
+        def create_publisher(self, cls, topic, qos):
+            rec["pubs"][topic] = Pub(topic, qos)
+            return rec["pubs"][topic]
+
+        def get_fully_qualified_name(self):
+            return "/" + self.name
+
+        def get_clock(self):
+            return types.SimpleNamespace(now=lambda: types.SimpleNamespace(nanoseconds=int(101.25e9)))
+
+        def destroy_node(self):
+            rec["destroyed"] = True
+
+    class Executor:
+        def __init__(self):
+            self.stop = threading.Event()
+
+        def add_node(self, node):
+            self.node = node
+
+        def spin(self):
+            self.stop.wait()
+
+        def shutdown(self, timeout_sec=None):
+            self.stop.set()
+
+    enum = types.SimpleNamespace
+    qos = mod("rclpy.qos", QoSProfile=lambda **kw: kw, HistoryPolicy=enum(KEEP_LAST="keep_last"),
+              ReliabilityPolicy=enum(BEST_EFFORT="best_effort", RELIABLE="reliable"),
+              DurabilityPolicy=enum(TRANSIENT_LOCAL="transient_local", VOLATILE="volatile"))
+    executors = mod("rclpy.executors", SingleThreadedExecutor=Executor)
+    signals = mod("rclpy.signals", SignalHandlerOptions=enum(NO="no"))
+    mod("rclpy", init=lambda args, signal_handler_options=None: rec.update(init=(args, signal_handler_options)),
+        create_node=Node, try_shutdown=lambda: rec.update(shutdown=True), qos=qos, executors=executors,
+        signals=signals)
+    return rec
+
+
+def test_rclpy_path_subscribes_decodes_and_publishes(monkeypatch):
+    import array
+
+    from utils.inference import Corner
+    from utils.ros_node import DetectionPublisher, RosSource
+
+    rec = _fake_ros2(monkeypatch)
+    logs: list[str] = []
+    src = RosSource("rclpy", "/cam/depth_registered/image_raw", "/cam/rgb/image_raw", argv=["x", "--ros-args"],
+                    log=logs.append, camera_timeout=0)
+    client = src.start()
+    assert rec["init"] == (["x", "--ros-args"], "no")  # our signal handling, not rclpy's
+    assert set(rec["subs"]) == {"/cam/depth_registered/image_raw", "/cam/rgb/image_raw",
+                                "/cam/depth_registered/camera_info"}
+    assert rec["subs"]["/cam/depth_registered/image_raw"][2]["reliability"] == "best_effort"
+    S = sys.modules["sensor_msgs.msg"]
+    B = sys.modules["builtin_interfaces.msg"]
+    info = S.CameraInfo(height=480, width=640, k=[525.0, 0, 318.0, 0, 523.0, 242.0, 0, 0, 1])
+    rec["subs"]["/cam/depth_registered/camera_info"][1](info)
+    depth = np.full((480, 640), 1000, np.uint16)
+    dmsg = S.Image(height=480, width=640, encoding="16UC1", step=1280, data=array.array("B", depth.tobytes()))
+    dmsg.header.stamp, dmsg.header.frame_id = B.Time(sec=101, nanosec=200_000_000), "cam_rgb_optical_frame"
+    rec["subs"]["/cam/depth_registered/image_raw"][1](dmsg)  # no RGB: processed all the same
+    src.should_stop = lambda: src.slot.received > 0 and src.slot.item is None
+    frames = list(src)
+    assert len(frames) == 1 and frames[0].t == pytest.approx(101.2) and frames[0].rgb is None
+    assert float(frames[0].depth_m[0, 0]) == pytest.approx(1.0) and src.intrinsics == (525.0, 523.0, 318.0, 242.0)
+    pub = DetectionPublisher(client, render=lambda det, caption: np.zeros((4, 6, 3), np.uint8))
+    det = types.SimpleNamespace(corners=[Corner(0.9, (10.0, 20.0), (98.0, 92.0), 1.0, (0.1, -0.2, 1.0)),
+                            Corner(0.5, (30.0, 40.0), (118.0, 112.0), None, None)])
+    lat = pub.publish(frames[0], det, {"frame": 0, "t": 101.2, "corners": []}, "caption")
+    assert lat == pytest.approx(0.05)  # the node's clock (101.25 s) minus the stamp
+    poses = rec["pubs"]["towel_corners/poses"].sent[0]
+    assert poses.header is dmsg.header and len(poses.poses) == 1  # the corner without depth has no pose
+    assert (poses.poses[0].position.x, poses.poses[0].position.z, poses.poses[0].orientation.w) == (0.1, 1.0, 1.0)
+    markers = rec["pubs"]["towel_corners/markers"].sent[0].markers
+    assert [m.action for m in markers] == [3, 0, 0] and markers[1].lifetime.sec == 1
+    img = rec["pubs"]["towel_corners/image"].sent[0]
+    assert isinstance(img.data, array.array) and len(img.data) == 4 * 6 * 3 and img.step == 18
+    assert rec["pubs"]["towel_corners/json"].sent[0].data.startswith('{"frame": 0')
+    src.close()
+    assert rec["shutdown"] and rec.get("destroyed")
