@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
+from data.dataset import CornerDataset
 from data.format import atomic_write_bytes
 from data.transforms import letterbox_geometry, trim_excess
 from utils.config import Config
-from utils.engine import EvalSettings, evaluate
+from utils.engine import EvalResult, EvalSettings, evaluate
 from utils.metrics import f1_at, format_f1_line, format_report_line
 from utils.runtime import memory_format, pick_device, resolve_precision
-from utils.setup import load_for_inference, make_dataset, make_loader
+from utils.setup import data_config, load_for_inference, make_dataset, make_loader
 from utils.visualize import heatmap_to_image_frame, output_panel
 
 
@@ -53,23 +57,50 @@ def save_pictures(ds, result, out_dir: str, split: str) -> int:
     return len(ds.files)
 
 
-def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:
-    """Evaluate ``cfg.ckpt`` on the validation split (and the training split with --val_data False)."""
-    if not cfg.ckpt:
-        raise SystemExit("error: --train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)")
+@dataclass
+class Evaluator:
+    """A checkpoint's model on its device, with the checkpoint's preprocessing (``cfg`` took its data config)."""
+
+    cfg: Config
+    model: torch.nn.Module
+    device: torch.device
+    precision: str
+    mem: torch.memory_format
+    ev: EvalSettings
+
+    def dataset(self, folder: str | Path) -> CornerDataset:
+        """A folder in the report's layout (imageN.csv with imageN.tif), read as the checkpoint was trained."""
+        return CornerDataset(folder, data_config(self.cfg, train=False))
+
+    def run(self, ds: CornerDataset, keep_heatmaps: bool = False, show_progress: bool = True,
+            desc: str = "val") -> EvalResult:
+        loader = make_loader(ds, self.cfg, shuffle=False, device=self.device)
+        return evaluate(self.model, loader, self.device, self.precision, self.cfg.stack_loss, self.ev,
+                        keep_heatmaps=keep_heatmaps, show_progress=show_progress, mem_format=self.mem, desc=desc)
+
+
+def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
+    """The model of ``cfg.ckpt`` on the device and precision ``cfg`` asks for; ``cfg`` takes its settings."""
     model, _ = load_for_inference(cfg.ckpt, cfg, given)
     device = pick_device(cfg.device)
     precision = resolve_precision(cfg.precision, device)
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
-    ev = EvalSettings(cfg.min_distance, cfg.peak_threshold, cfg.match_px)
+    return Evaluator(cfg, model, device, precision, mem, EvalSettings(cfg.min_distance, cfg.peak_threshold,
+                                                                      cfg.match_px))
+
+
+def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:
+    """Evaluate ``cfg.ckpt`` on the validation split (and the training split with --val_data False)."""
+    if not cfg.ckpt:
+        raise SystemExit("error: --train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)")
+    evaluator = load_evaluator(cfg, given)
+    precision = evaluator.precision
     splits = ["val"] if cfg.val_data else ["train", "val"]
     results = {}
     for split in splits:
         ds = make_dataset(cfg, split, train=False)
-        loader = make_loader(ds, cfg, shuffle=False, device=device)
-        res = evaluate(model, loader, device, precision, cfg.stack_loss, ev, keep_heatmaps=cfg.save_imgs,
-                       show_progress=show_progress, mem_format=mem, desc=split)
+        res = evaluator.run(ds, keep_heatmaps=cfg.save_imgs, show_progress=show_progress, desc=split)
         print(f"{split} ({len(ds)} images, precision {precision}):")
         print(format_report_line(res.summary))
         f1 = f1_at(res.peaks, res.corners, cfg.threshold, cfg.f1_px)
