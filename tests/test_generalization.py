@@ -114,6 +114,32 @@ def test_cached_row_is_reused_and_a_changed_parameter_regenerates(tmp_path):
     assert made and (folder / "meta.json").is_file()
 
 
+def test_interrupted_row_is_completed_not_restarted(tmp_path, monkeypatch):
+    import data.synthetic as syn
+
+    row = gb.ROW_BY_KEY["clutter=off"]
+    real_worker, calls = syn._worker, []
+
+    def dies_on_second(job):
+        calls.append(job)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_worker(job)
+
+    monkeypatch.setattr(syn, "_worker", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        gb.ensure_row(row, 3, tmp_path)
+    folder = tmp_path / row.slug
+    first = folder / "val_dataset" / "image0.tif"
+    stamp = first.stat().st_mtime_ns
+    assert not (folder / gb.ROW_FILE).exists()
+    monkeypatch.setattr(syn, "_worker", real_worker)
+    _, made = gb.ensure_row(row, 3, tmp_path)
+    assert made and first.stat().st_mtime_ns == stamp and len(gb.row_samples(folder)) == 3
+    fresh, _ = gb.ensure_row(row, 3, tmp_path / "fresh")
+    assert (fresh / "val_dataset" / "image2.tif").read_bytes() == (folder / "val_dataset" / "image2.tif").read_bytes()
+
+
 def test_median_and_worst_on_hand_made_numbers():
     nan = float("nan")
     s = gb.column_summary([("a", 80.0, 95.0), ("b", 70.0, 91.0), ("c", 90.0, 85.0), ("d", nan, nan)],

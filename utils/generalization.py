@@ -143,7 +143,7 @@ def ensure_row(row: Row, num: int, cache: Path, workers: int = 1) -> tuple[Path,
 
     Returns (folder, whether it was generated now).
     """
-    from data.synthetic import generate
+    from data.synthetic import STATE_DIR, generate
 
     folder = Path(cache) / row.slug
     want = row_record(row, num)
@@ -156,11 +156,23 @@ def ensure_row(row: Row, num: int, cache: Path, workers: int = 1) -> tuple[Path,
             pass  # a damaged record: regenerate
     folder.mkdir(parents=True, exist_ok=True)
     rec_file.unlink(missing_ok=True)
-    generate(folder, row.gen_params(num), workers=max(1, workers), force=True, progress=False)
-    tmp = folder / f".{ROW_FILE}.tmp{os.getpid()}"
-    tmp.write_text(json.dumps(want, sort_keys=True, indent=1) + "\n")
-    os.replace(tmp, rec_file)
+    # an interrupted generation of the same row (same parameters and code) is completed, anything else replaced
+    pending = folder / f".{ROW_FILE}.pending"
+    try:
+        resume = json.loads(pending.read_text()) == want and (folder / STATE_DIR / "run.json").is_file()
+    except (OSError, ValueError):
+        resume = False
+    _write_json(pending, want)
+    generate(folder, row.gen_params(num), workers=max(1, workers), force=not resume, resume=resume, progress=False)
+    _write_json(rec_file, want)
+    pending.unlink()
     return folder, True
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1) + "\n")
+    os.replace(tmp, path)
 
 
 def row_samples(folder: Path) -> list[dict]:
@@ -608,7 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cache", default="", help="folder of the generated rows (default .cache/generalization)")
     ap.add_argument("--data_dir", default="data/", help="default dataset: its val split is a reference row if present")
     ap.add_argument("--quick", action="store_true", help=f"a subset of the rows ({', '.join(QUICK_ROWS)}) at "
-                                                         f"{QUICK_NUM} samples each: for the tests")
+                                                         f"{QUICK_NUM} samples each, reference rows cut to as many: "
+                                                         f"for the tests")
     ap.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
     ap.add_argument("--batch_size", type=int, default=1)
