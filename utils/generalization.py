@@ -406,7 +406,7 @@ def run(args: argparse.Namespace) -> dict:
         res = {c.label: evaluate_folder(c, folder, max_ref) for c in columns}
         first = next(iter(res.values()))
         out_rows.append({"key": f"{factor}={value}", "title": title, "factor": factor, "value": str(value),
-                         "number": None, "seed": seed, "kind": "reference", "counted": False, "path": str(folder),
+                         "number": None, "seed": seed, "kind": "reference", "counted": False, "path": shown(folder),
                          "images": first["images"], "corners": first["corners"], "results": res})
         bar.update(1)
     for (ckpt, row), col in zip(loo_specs, loo_cols):
@@ -433,7 +433,7 @@ def run(args: argparse.Namespace) -> dict:
         "benchmark": "utils.generalization",
         "date": datetime.date.today().isoformat(),
         "command": "python -m utils.generalization " + " ".join(args.argv),
-        "quick": bool(args.quick), "num": num, "cache": str(cache), "rows_generated_now": generated,
+        "quick": bool(args.quick), "num": num, "cache": shown(cache), "rows_generated_now": generated,
         "seeds": {"training_below": TRAIN_SEED_LIMIT, "benchmark_base": BENCHMARK_SEED_BASE,
                   "rule": "training sets use seeds < 100000; row k of the benchmark uses 900000 + k"},
         "targets": TARGETS,
@@ -443,6 +443,15 @@ def run(args: argparse.Namespace) -> dict:
         "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column} for ckpt, row in loo_specs],
         "rows": out_rows, "summary": summary, "warnings": warnings,
     }
+
+
+def shown(path) -> str:
+    """A path as the report shows it: relative to the working folder when inside it (no machine's prefix)."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
 
 
 def _seed_of(data_dir: Path):
@@ -455,7 +464,7 @@ def _seed_of(data_dir: Path):
 def _row_entry(row: Row, num: int, folder: Path, res: dict, kind: str, other: int) -> dict:
     first = next(iter(res.values()))
     return {"key": row.key, "title": row.title, "factor": row.factor, "value": row.value, "number": row.number,
-            "seed": row.seed, "kind": kind, "counted": True, "path": str(folder), "other_samples": other,
+            "seed": row.seed, "kind": kind, "counted": True, "path": shown(folder), "other_samples": other,
             "params": row_record(row, num)["params"],
             "images": first["images"], "corners": first["corners"], "results": res}
 
@@ -527,9 +536,10 @@ def plot_recall(report: dict, path: Path) -> None:
                                                              if r["kind"] == "loo" else r["value"])
         vals = [r["results"].get(lab, {}).get("recall") for lab in labels]
         groups.setdefault(group, []).append((str(value)[:28], vals))
-    bar_w, val_gap, grp_gap, left, top, plot_h, label_h = 12, 8, 26, 60, 50, 300, 170
-    n = len(labels)
     font = cv2.FONT_HERSHEY_SIMPLEX
+    longest = max((cv2.getTextSize(v, font, 0.38, 1)[0][0] for vals in groups.values() for v, _ in vals), default=0)
+    bar_w, val_gap, grp_gap, left, top, plot_h, label_h = 12, 8, 26, 60, 50, 300, longest + 44
+    n = len(labels)
     # a group is as wide as its bars, or as its name
     span = {g: max(len(v) * (n * bar_w + val_gap), cv2.getTextSize(g, font, 0.42, 1)[0][0] + 8)
             for g, v in groups.items()}
@@ -563,7 +573,7 @@ def plot_recall(report: dict, path: Path) -> None:
             (tw, th), _ = cv2.getTextSize(value, font, 0.38, 1)
             tile = np.full((th + 6, tw + 4, 3), 255, np.uint8)
             cv2.putText(tile, value, (2, th + 2), font, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
-            tile = cv2.rotate(tile, cv2.ROTATE_90_COUNTERCLOCKWISE)[:label_h - 30]
+            tile = cv2.rotate(tile, cv2.ROTATE_90_COUNTERCLOCKWISE)
             cx = x + (n * bar_w) // 2 - tile.shape[1] // 2
             if cx >= 0 and cx + tile.shape[1] <= width:
                 img[base + 4:base + 4 + tile.shape[0], cx:cx + tile.shape[1]] = np.minimum(
