@@ -64,6 +64,9 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+EPOCHS = int(__import__("os").environ.get("TINY_EPOCHS", 60))
+
+
 def test_tiny_model_learns_its_training_samples(tmp_path, one_thread):
     """A 32-feature hourglass at 128 px reaches 100% 1-precision on its 4 samples (eval mode), and its
     metrics in bf16 equal fp32's within 1 percentage point."""
@@ -77,7 +80,7 @@ def test_tiny_model_learns_its_training_samples(tmp_path, one_thread):
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, 40, 0.1)
     ev = EvalSettings()
-    for epoch in range(60):  # a fixed schedule: the check below must not choose when to stop
+    for epoch in range(EPOCHS):  # a fixed schedule: the check below must not choose when to stop
         train_one_epoch(model, make_loader(ds, cfg, True, dev), opt, dev, "bf16", "all", ev, epoch,
                         mem_format=torch.channels_last, show_progress=False)
         sched.step()
@@ -217,7 +220,7 @@ def test_gpu_checkpoint_loads_on_cpu(tmp_path, monkeypatch, capsys):
     # the CLI evaluates it, and resumes training from it, on the CPU
     assert cli.main(["--train", "False", "--ckpt", str(gpu), "--data_dir", str(data), *TINY]) == 0
     assert " * Recall(%): " in capsys.readouterr().out
-    out = fit(_cfg(data, tmp_path / "gpu", num_epochs=2, ckpt=str(gpu)), {"ckpt"}, show_progress=False)
+    out = fit(_cfg(data, tmp_path / "gpu", num_epochs=2, ckpt=str(gpu)), {"ckpt", "num_epochs"}, show_progress=False)
     assert [h["epoch"] for h in out["history"]] == [0, 1]
     if torch.cuda.is_available():  # pragma: no cover - only on a GPU machine: a file torch.save wrote from CUDA
         m = model_from_config(_cfg(data, tmp_path)).cuda()
