@@ -64,23 +64,22 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-EPOCHS = int(__import__("os").environ.get("TINY_EPOCHS", 60))
-
-
 def test_tiny_model_learns_its_training_samples(tmp_path, one_thread):
     """A 32-feature hourglass at 128 px reaches 100% 1-precision on its 4 samples (eval mode), and its
     metrics in bf16 equal fp32's within 1 percentage point."""
     data = write_dataset(tmp_path / "data", 4, 1, seed=1)
     cfg = Config(data_dir=str(data), features=32, input_size=128, batch_size=2, augment=False, sigma=14,
-                 lr=1e-3)
+                 lr=2e-3)
     torch.manual_seed(0)
     ds = make_dataset(cfg, "train", train=False)
     dev = torch.device("cpu")
     model = model_from_config(cfg).to(memory_format=torch.channels_last)
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.StepLR(opt, 40, 0.1)
+    # 60 epochs at 2e-3 then 30 at 2e-4: 100% with torch seeds 0-3 on these package versions; the former
+    # 40 + 20 epochs at 1e-3 left its zero-output plateau too late to converge on some versions
+    sched = torch.optim.lr_scheduler.StepLR(opt, 60, 0.1)
     ev = EvalSettings()
-    for epoch in range(EPOCHS):  # a fixed schedule: the check below must not choose when to stop
+    for epoch in range(90):  # a fixed schedule: the check below must not choose when to stop
         train_one_epoch(model, make_loader(ds, cfg, True, dev), opt, dev, "bf16", "all", ev, epoch,
                         mem_format=torch.channels_last, show_progress=False)
         sched.step()
