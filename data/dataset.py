@@ -19,7 +19,7 @@ from torch.utils.data import Dataset
 from data import transforms as T
 from data.channels import make_channels
 from data.format import CANVAS, CropBox, DatasetError, natural_key, read_corners_csv, read_depth, read_rgb
-from utils.targets import gaussian_heatmap
+from data.targets import gaussian_heatmap
 
 DEPTH_NAMES = ("{}.tif", "{}.tiff", "{}.npy", "{}_depth.tif", "{}_depth.png", "{}_depth.npy")
 RGB_NAMES = ("{}.png", "{}_rgb.png")

@@ -122,12 +122,10 @@ class StackedHourglass(nn.Module):
         return outs
 
 
-def build_model(cfg: dict) -> StackedHourglass:
-    """Model from a configuration dict (keys of ``utils.config.MODEL_KEYS``)."""
-    from data.channels import input_channels
-
-    cin = input_channels(cfg["channels"]) if cfg.get("depth", True) else 3
-    return StackedHourglass(in_channels=cin, stacks=int(cfg["stacks"]), blocks=int(cfg["blocks"]),
+def build_model(cfg: dict, in_channels: int) -> StackedHourglass:
+    """Model from a configuration dict (keys of ``utils.config.MODEL_KEYS``) and its input channel count
+    (``data.channels.input_channels`` of the channel mode; ``utils.setup.model_from_dict`` does both)."""
+    return StackedHourglass(in_channels=int(in_channels), stacks=int(cfg["stacks"]), blocks=int(cfg["blocks"]),
                             features=int(cfg["features"]), joints=int(cfg.get("joints", 1)),
                             lift_conv=cfg.get("depth", True) and cfg["channels"] == "conv")
 
@@ -177,17 +175,19 @@ def map_bearpaw_key(key: str, depth: int = 4) -> str | None:
     return None
 
 
-def load_pretrained(model: StackedHourglass, path: str) -> list[str]:
-    """Load MPII hourglass weights (bearpaw ``hg_s2_b1`` layout) into ``model``; return missing keys.
+class PretrainedError(ValueError):
+    """Pretrained weights that do not fit the model (``utils.setup`` reports it as a CheckpointError)."""
+
+
+def load_pretrained(model: StackedHourglass, ckpt: dict, path: str = "pretrained checkpoint") -> list[str]:
+    """Load MPII hourglass weights (bearpaw ``hg_s2_b1`` layout, the loaded file's dict) into ``model``;
+    return missing keys. ``path`` only names the source in messages.
 
     The stem must be 64 -> 128 -> 256 channels (``features`` 256) and ``joints`` 16.
     """
-    from utils.checkpoint import CheckpointError, read_checkpoint
-
-    ckpt = read_checkpoint(path)
     state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
     if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: no state_dict in the pretrained checkpoint")
+        raise PretrainedError(f"{path}: no state_dict in the pretrained checkpoint")
     own = model.state_dict()
     mapped = {}
     for k, v in state.items():
@@ -195,14 +195,14 @@ def load_pretrained(model: StackedHourglass, path: str) -> list[str]:
         if name is None or not isinstance(v, torch.Tensor):
             continue
         if name not in own:
-            raise CheckpointError(f"{path}: key {k!r} maps to {name!r}, which this model lacks "
+            raise PretrainedError(f"{path}: key {k!r} maps to {name!r}, which this model lacks "
                                   f"(use --features 256 --joints 16 with MPII weights)")
         if own[name].shape != v.shape:
-            raise CheckpointError(f"{path}: {k!r} has shape {tuple(v.shape)}, the model expects "
+            raise PretrainedError(f"{path}: {k!r} has shape {tuple(v.shape)}, the model expects "
                                   f"{tuple(own[name].shape)} (use --features 256 --joints 16)")
         mapped[name] = v
     if not mapped:
-        raise CheckpointError(f"{path}: no hourglass weights recognised (expected bearpaw hg_s2_b1 layout)")
+        raise PretrainedError(f"{path}: no hourglass weights recognised (expected bearpaw hg_s2_b1 layout)")
     missing = [k for k in own if k not in mapped]
     model.load_state_dict(mapped, strict=False)
     return missing

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 import main as cli
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 

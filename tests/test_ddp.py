@@ -18,7 +18,7 @@ import pytest
 import torch
 from torch.utils.data.distributed import DistributedSampler
 
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 from utils.checkpoint import read_checkpoint
 from utils.config import parse_config
 from utils.engine import heatmap_loss

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 from utils.experiments import GRID, main
 
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from data.seeds import TRAIN_SEED_LIMIT, is_benchmark_seed, is_training_seed
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 from utils import generalization as gb
 from utils.checkpoint import save_checkpoint
 from utils.config import Config

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from data.tiny import write_dataset
 from tests.test_reliability import ENV, ROOT, TINY
-from tests.tiny_data import write_dataset
 from utils.checkpoint import read_checkpoint
 from utils.config import parse_config
 

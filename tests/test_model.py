@@ -6,8 +6,9 @@ import pytest
 import torch
 import torch.nn as nn
 
-from models.hourglass import StackedHourglass, build_model, load_pretrained, map_bearpaw_key
+from models.hourglass import StackedHourglass, build_model, map_bearpaw_key
 from utils.checkpoint import CheckpointError
+from utils.setup import load_pretrained_file
 
 
 @pytest.mark.parametrize("stacks", [1, 2, 3])
@@ -57,7 +58,7 @@ def test_in_place_activations_keep_gradients_exact():
 
 
 def test_conv_mode_takes_one_channel():
-    m = build_model({"channels": "conv", "depth": True, "stacks": 2, "blocks": 1, "features": 16, "joints": 1})
+    m = build_model({"channels": "conv", "depth": True, "stacks": 2, "blocks": 1, "features": 16, "joints": 1}, 1)
     assert m.lift is not None and m.lift.in_channels == 1
     with torch.no_grad():
         assert m.eval()(torch.rand(1, 1, 64, 64))[-1].shape == (1, 1, 64, 64)
@@ -117,7 +118,7 @@ def test_load_bearpaw_layout(tmp_path):
     path = tmp_path / "hg_s2_b1.pth.tar"
     torch.save({"epoch": 100, "arch": "hg", "state_dict": state}, path)
     m = StackedHourglass(stacks=2, features=256, joints=16)
-    missing = load_pretrained(m, str(path))
+    missing = load_pretrained_file(m, str(path))
     own = m.state_dict()
     # every tensor of the MPII layout landed at its place
     for k, v in state.items():
@@ -134,7 +135,7 @@ def test_pretrained_needs_matching_model(tmp_path):
     path = tmp_path / "mpii.pth"
     torch.save({"state_dict": _bp_state()}, path)
     with pytest.raises(CheckpointError, match="--features 256 --joints 16"):
-        load_pretrained(StackedHourglass(stacks=2, features=256, joints=1), str(path))
+        load_pretrained_file(StackedHourglass(stacks=2, features=256, joints=1), str(path))
 
 
 def test_key_mapping_examples():

@@ -10,7 +10,7 @@ from data import transforms as T
 from data.channels import dec_channels, make_channels
 from data.dataset import CornerDataset, DataConfig, augment, list_samples
 from data.format import CROP_SHAPE, DEFAULT_CROP, DatasetError, write_corners_csv, write_depth_tif
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 from utils.targets import gaussian_heatmap
 
 

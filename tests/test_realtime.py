@@ -15,9 +15,8 @@ import torch
 import realtime
 from data.dataset import CornerDataset, DataConfig
 from data.format import DEFAULT_CROP, FRAME_SHAPE, read_depth, write_depth_tif, write_rgb_png
-from models.hourglass import build_model
+from data.tiny import write_dataset
 from tests.test_ingest import scenario, write_bag
-from tests.tiny_data import write_dataset
 from utils import sources
 from utils.checkpoint import save_checkpoint
 from utils.config import DATA_KEYS, MODEL_KEYS, Config
@@ -31,6 +30,7 @@ from utils.inference import (
     prepare,
     window_median_depth,
 )
+from utils.setup import model_from_dict
 from utils.targets import gaussian_heatmap
 
 OFF = (DEFAULT_CROP.top, DEFAULT_CROP.left)
@@ -42,7 +42,7 @@ def tiny_checkpoint(path: Path, channels: str = "dec", seed: int = 0) -> Path:
     """A features-16, 64-px StackedHourglass saved the way training saves it."""
     cfg = Config(features=16, input_size=64, stacks=1, channels=channels)
     torch.manual_seed(seed)
-    model = build_model(cfg.model_config())
+    model = model_from_dict(cfg.model_config())
     for s in model.stacks:  # a stronger head than the near-zero init: distinct peaks to compare
         torch.nn.init.normal_(s.score.weight, std=0.5)
         torch.nn.init.constant_(s.score.bias, 1.0)  # mostly positive, so thresholds find peaks

@@ -17,7 +17,7 @@ import torch
 
 import main as cli
 from data.format import CROP_SHAPE, atomic_write_bytes, format_corners_csv
-from tests.tiny_data import make_sample, write_dataset
+from data.tiny import make_sample, write_dataset
 from utils.checkpoint import CheckpointError, read_checkpoint
 from utils.config import parse_config
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import main as cli
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 from utils.checkpoint import read_checkpoint
 from utils.config import ConfigError, parse_config
 from utils.setup import NOT_RESTORED, restore_training_settings

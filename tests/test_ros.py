@@ -27,8 +27,8 @@ import numpy as np
 import pytest
 
 from data.format import CROP_SHAPE, FRAME_SHAPE, read_raw_array, read_rgb
+from data.tiny import write_dataset
 from tests.test_realtime import tiny_checkpoint
-from tests.tiny_data import write_dataset
 from utils.ros_client import strip_ros_args
 from utils.ros_node import FrameSlot, info_topic_for
 

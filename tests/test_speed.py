@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from data.tiny import write_dataset
 from models.hourglass import StackedHourglass, fold_batchnorm
-from tests.tiny_data import write_dataset
 from utils.config import Config
 from utils.engine import EvalSettings, peaks_in_image_frame, score_batch
 from utils.metrics import find_peaks, find_peaks_torch, summarize

@@ -11,8 +11,8 @@ import pytest
 import torch
 
 import main as cli
+from data.tiny import write_dataset
 from models.hourglass import fast_inference_model
-from tests.tiny_data import write_dataset
 from utils.checkpoint import read_checkpoint
 from utils.config import Config
 from utils.engine import EvalSettings, evaluate, train_one_epoch
@@ -193,8 +193,8 @@ def test_gpu_checkpoint_loads_on_cpu(tmp_path, monkeypatch, capsys):
 
     import torch.serialization
 
-    from models.hourglass import build_model
     from utils.checkpoint import load_model_state, save_checkpoint
+    from utils.setup import model_from_dict
 
     data = write_dataset(tmp_path / "data", 2, 1, seed=17)
     fit(_cfg(data, tmp_path / "ck", num_epochs=1), set(), show_progress=False)
@@ -214,7 +214,7 @@ def test_gpu_checkpoint_loads_on_cpu(tmp_path, monkeypatch, capsys):
     state = back["model_state_dict"]
     assert all(v.device.type == "cpu" for v in state.values())
     assert all(torch.equal(state[k], ck["model_state_dict"][k]) for k in ck["model_state_dict"])
-    model = build_model(back["model_config"])
+    model = model_from_dict(back["model_config"])
     load_model_state(model, gpu, state)
     # the CLI evaluates it, and resumes training from it, on the CPU
     assert cli.main(["--train", "False", "--ckpt", str(gpu), "--data_dir", str(data), *TINY]) == 0

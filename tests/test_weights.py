@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from models.hourglass import build_model
 from utils.checkpoint import load_model_state, read_checkpoint
+from utils.setup import model_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "checkpoints" / "get_weights.sh"
@@ -24,7 +24,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 def test_shipped_model_is_small_self_describing_and_verified():
     assert SHIPPED.stat().st_size <= 30 * 2 ** 20
     ck = read_checkpoint(SHIPPED)
-    model = build_model(ck["model_config"])
+    model = model_from_dict(ck["model_config"])
     load_model_state(model, SHIPPED, ck["model_state_dict"])
     assert all(p.dtype == torch.float32 for p in model.parameters())  # fp16 storage loads as fp32
     assert {"crop", "input_size", "channels"} <= set(ck["data_config"])

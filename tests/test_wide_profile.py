@@ -16,7 +16,7 @@ from data.scene import Table, box, mesh_depth
 from data.sensor import SENSOR_FAMILIES
 from data.synthetic import GenParams, generate, generate_sample
 from data.synthetic_wide import WideParams, _second_cloth, draw_camera
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 
 
 def _wide(**over) -> GenParams:

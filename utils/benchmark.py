@@ -168,7 +168,7 @@ def onnx_fn(model: torch.nn.Module, size: int, threads: int, tmp: Path) -> Calla
 
 
 def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> None:
-    ours = build_model(FULL_MODEL)
+    ours = build_model(FULL_MODEL, 3)
     peer = peer_model()
     threads = torch.get_num_threads()
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -232,7 +232,7 @@ def train_step_fn(size: int, batch: int, precision: str, device: torch.device) -
     from utils.runtime import autocast, memory_format
 
     mem = memory_format(precision, device)
-    model = build_model(FULL_MODEL).to(device).to(memory_format=mem).train()
+    model = build_model(FULL_MODEL, 3).to(device).to(memory_format=mem).train()
     opt = torch.optim.RMSprop(model.parameters(), lr=5e-4)
     x = torch.rand(batch, 3, size, size, device=device).contiguous(memory_format=mem)
     target = torch.rand(batch, 1, size, size, device=device) * 0.1
@@ -265,9 +265,9 @@ def bench_training(args, device: torch.device, rows: list[Row]) -> dict:
 
 
 def _loader_dataset(root: Path, n: int) -> Path:
-    """Towel-like samples (tests/tiny_data.py) at the real crop size; corners outside the frame redrawn."""
+    """Towel-like samples (data/tiny.py) at the real crop size; corners outside the frame redrawn."""
     from data.format import CROP_SHAPE, write_corners_csv, write_depth_tif
-    from tests.tiny_data import make_sample
+    from data.tiny import make_sample
 
     rng = np.random.default_rng(0)
     d = root / "train_dataset"

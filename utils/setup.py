@@ -9,9 +9,10 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from data.channels import input_channels
 from data.dataset import CornerDataset, DataConfig, collate
 from data.format import CropBox, DatasetError
-from models.hourglass import StackedHourglass, build_model
+from models.hourglass import PretrainedError, StackedHourglass, build_model, load_pretrained
 from utils.checkpoint import CheckpointError, check_config, load_model_state, read_checkpoint
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
 
@@ -58,10 +59,24 @@ def check_sizes(cfg: Config, origin: dict[str, str] | None = None) -> None:
     validate_config(cfg, origin)
 
 
+def model_from_dict(model_config: dict) -> StackedHourglass:
+    """The network of a model configuration dict (``Config.model_config()``, or a checkpoint's)."""
+    cin = input_channels(model_config["channels"]) if model_config.get("depth", True) else 3
+    return build_model(model_config, cin)
+
+
 def model_from_config(cfg: Config) -> StackedHourglass:
     if cfg.pretrained and cfg.joints != 16:
         cfg.joints = 16
-    return build_model(cfg.model_config())
+    return model_from_dict(cfg.model_config())
+
+
+def load_pretrained_file(model: StackedHourglass, path: str) -> list[str]:
+    """MPII weights (bearpaw ``hg_s2_b1`` layout) from ``path`` into ``model``; the missing keys."""
+    try:
+        return load_pretrained(model, read_checkpoint(path), str(path))
+    except PretrainedError as e:
+        raise CheckpointError(str(e)) from e
 
 
 def apply_checkpoint_config(cfg: Config, ckpt_path: str, ckpt: dict, given: set[str]) -> None:
@@ -157,7 +172,7 @@ def load_for_inference(ckpt_path: str, cfg: Config, given: set[str]) -> tuple[St
     apply_checkpoint_config(cfg, ckpt_path, ckpt, given)
     if "model_state_dict" not in ckpt:
         raise CheckpointError(f"{ckpt_path}: checkpoint has no model_state_dict")
-    model = build_model(cfg.model_config())
+    model = model_from_dict(cfg.model_config())
     load_model_state(model, ckpt_path, ckpt["model_state_dict"])
     return model, ckpt
 

@@ -35,7 +35,7 @@ def soak(epochs: int = 20, workers: int = 0, samples: int = 6, input_size: int =
     import io
 
     import utils.train as train
-    from tests.tiny_data import write_dataset
+    from data.tiny import write_dataset
     from utils.config import parse_config
 
     rss: list[float] = []

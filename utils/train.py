@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.hourglass import load_pretrained
 from utils import distributed as ddp
 from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, remove_stale_temps, save_checkpoint
 from utils.config import Config
@@ -25,6 +24,7 @@ from utils.runtime import memory_format, needs_grad_scaler, pick_device, resolve
 from utils.setup import (
     apply_checkpoint_config,
     check_sizes,
+    load_pretrained_file,
     make_dataset,
     make_loader,
     model_from_config,
@@ -280,7 +280,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     val_ds = make_dataset(cfg, "val", train=False)
     model = model_from_config(cfg)
     if cfg.pretrained and ckpt is None:
-        missing = load_pretrained(model, cfg.pretrained)
+        missing = load_pretrained_file(model, cfg.pretrained)
         print(f"loaded MPII weights from {cfg.pretrained} ({len(missing)} tensors left at initialisation)")
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
