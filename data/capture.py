@@ -37,8 +37,8 @@ CAPTURE_FILE = re.compile(r"^image(\d+)(?:_[a-z]+)?\.[a-z0-9]+$", re.IGNORECASE)
 
 
 def ros_flavour() -> str | None:
-    """``"rospy"``, ``"rclpy"`` or None, by what is importable (see :func:`utils.ros_client.ros_flavour`)."""
-    from utils.ros_client import ros_flavour as find
+    """``"rospy"``, ``"rclpy"`` or None, by what is importable (see :func:`data.ros_client.ros_flavour`)."""
+    from data.ros_client import ros_flavour as find
 
     return find()
 
@@ -50,7 +50,7 @@ def next_index(out: Path) -> int:
 
 
 def _stamp(msg: Any) -> float:
-    from utils.ros_client import stamp_seconds
+    from data.ros_client import stamp_seconds
 
     return stamp_seconds(msg.header.stamp)
 
@@ -113,11 +113,11 @@ class CaptureSession:
 
 def run_ros(flavour: str, session: CaptureSession, depth_topic: str, rgb_topic: str,
             argv: list[str] | None = None) -> None:
-    """Subscribe with rospy or rclpy (:mod:`utils.ros_client`) and save a pair at each Enter; q + Enter,
+    """Subscribe with rospy or rclpy (:mod:`data.ros_client`) and save a pair at each Enter; q + Enter,
     end of input, Ctrl-C or SIGTERM quits."""
     import signal
 
-    from utils.ros_client import connect
+    from data.ros_client import connect
 
     def terminate(_sig: int, _frame: Any) -> None:
         raise KeyboardInterrupt
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depth_topic", default=HW_DEPTH_TOPIC, help="depth topic (default hw_registered)")
     ap.add_argument("--rgb_topic", default=RGB_TOPIC, help="RGB topic")
     ap.add_argument("--max_dt", type=float, default=1 / 60, help="max depth-RGB time gap in s")
-    from utils.ros_client import strip_ros_args
+    from data.ros_client import strip_ros_args
 
     args = ap.parse_args(strip_ros_args(sys.argv[1:] if argv is None else argv))
     flavour = ros_flavour()

@@ -16,7 +16,17 @@ from pathlib import Path
 
 import numpy as np
 
-from data.convert import (
+from data.format import (
+    COLORS,
+    DatasetError,
+    atomic_write_bytes,
+    depth_to_metres,
+    read_json_object,
+    read_raw_array,
+    read_rgb,
+    write_depth_tif,
+)
+from data.interop import (
     SPLITS,
     Prepared,
     Sample,
@@ -32,16 +42,6 @@ from data.convert import (
     refuse_overwrite,
     write_png,
     write_sources,
-)
-from data.format import (
-    COLORS,
-    DatasetError,
-    atomic_write_bytes,
-    depth_to_metres,
-    read_json_object,
-    read_raw_array,
-    read_rgb,
-    write_depth_tif,
 )
 
 CATEGORY = {"id": 1, "name": "towel", "supercategory": "cloth"}

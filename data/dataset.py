@@ -17,8 +17,17 @@ import torch
 from torch.utils.data import Dataset
 
 from data import transforms as T
-from data.channels import make_channels
 from data.format import CANVAS, CropBox, DatasetError, natural_key, read_corners_csv, read_depth, read_rgb
+from data.preprocess import (  # noqa: F401 (the normalisation's names are also read from here)
+    DEPTH_NORMS,
+    HEIGHT_RANGE_M,
+    PreprocessSpec,
+    crop_and_normalise,
+    normalise_depth,
+    preprocess,
+    table_plane,
+    table_plane_inverse,
+)
 from data.targets import gaussian_heatmap
 
 DEPTH_NAMES = ("{}.tif", "{}.tiff", "{}.npy", "{}_depth.tif", "{}_depth.png", "{}_depth.npy")
@@ -49,107 +58,6 @@ def list_samples(split_dir: str | os.PathLike) -> list[SampleFiles]:
     return out
 
 
-DEPTH_NORMS = ("max", "height", "plane")
-HEIGHT_RANGE_M = 0.08  # `height` mode: 0..8 cm above the table fills [0, 1]
-
-
-def table_plane(depth_m: np.ndarray, step: int = 8, iters: int = 3) -> np.ndarray:
-    """Depth of the table plane at every pixel, fitted to the valid readings.
-
-    Least squares on a subsampled grid, refitted on the points that lie on or behind the
-    plane (the towel is in front of it), so the cloth does not pull the fit.
-    """
-    h, w = depth_m.shape
-    rr, cc = np.mgrid[0:h:step, 0:w:step]
-    z = depth_m[::step, ::step]
-    keep = z > 0
-    a = np.stack([rr.ravel(), cc.ravel(), np.ones(rr.size)], axis=1).astype(np.float64)
-    zf = z.ravel().astype(np.float64)
-    sel = keep.ravel()
-    coef = np.zeros(3)
-    for _ in range(iters):
-        if sel.sum() < 3:
-            break
-        coef, *_ = np.linalg.lstsq(a[sel], zf[sel], rcond=None)
-        resid = (a @ coef) - zf  # > 0: in front of the plane
-        sel = keep.ravel() & (resid < 0.004)
-    rows = (coef[0] * np.arange(h, dtype=np.float32))[:, None]
-    cols = (coef[1] * np.arange(w, dtype=np.float32) + coef[2])[None, :]
-    return (rows + cols).astype(np.float32)
-
-
-def table_plane_inverse(depth_m: np.ndarray, step: int = 8, hypotheses: int = 96, iters: int = 3) -> np.ndarray:
-    """Depth of the dominant plane (the table) at every pixel, for any camera tilt; 0 where none fits.
-
-    A plane seen by a pinhole camera has an inverse depth that is linear in (row, col), whatever the
-    intrinsics, so the fit needs none: RANSAC on a subsampled grid picks the plane that holds the most
-    readings (the table, not the floor past its edge nor a box top), then least squares on the points
-    on or behind it refines it (the towel lies in front). The hypotheses come from a fixed seed: the
-    same frame always gives the same plane, in training, evaluation and live.
-    """
-    h, w = depth_m.shape
-    rr, cc = np.mgrid[0:h:step, 0:w:step]
-    z = depth_m[::step, ::step].astype(np.float64)
-    keep = (z > 0) & np.isfinite(z)
-    if keep.sum() < 3:
-        return np.zeros((h, w), np.float32)
-    a = np.stack([rr[keep], cc[keep], np.ones(int(keep.sum()))], axis=1).astype(np.float64)
-    zk = z[keep]
-    inv = 1.0 / zk
-    tol = 0.006 + 0.004 * zk ** 2  # metres: a plane's readings scatter by the sensor noise, which grows with z
-    rng = np.random.default_rng(0)
-    picks = rng.integers(0, len(zk), (hypotheses, 3))  # a repeated point gives det 0 and is dropped
-    mats = a[picks]  # (K, 3, 3)
-    ok = np.abs(np.linalg.det(mats)) > 1e-12
-    if not ok.any():
-        return np.zeros((h, w), np.float32)
-    coefs = np.linalg.solve(mats[ok], inv[picks[ok]][..., None])[..., 0]  # (K, 3)
-    pred = a @ coefs.T  # (N, K) inverse depth of every reading under every hypothesis
-    with np.errstate(divide="ignore"):
-        zp = np.where(pred > 0, 1.0 / pred, np.inf)
-    counts = np.count_nonzero(np.abs(zp - zk[:, None]) < tol[:, None], axis=0)
-    best = coefs[int(np.argmax(counts))]  # the first of equals, as a loop would pick
-    coef = best
-    for _ in range(iters):
-        pred = a @ coef
-        with np.errstate(divide="ignore"):
-            zp = np.where(pred > 0, 1.0 / pred, np.inf)
-        resid = zp - zk  # > 0: the reading is in front of the plane
-        sel = (resid < np.minimum(tol, 0.004)) & (resid > -tol)
-        if sel.sum() < 3:
-            break
-        coef, *_ = np.linalg.lstsq(a[sel], inv[sel], rcond=None)
-    rows = (coef[0] * np.arange(h, dtype=np.float64))[:, None]
-    cols = (coef[1] * np.arange(w, dtype=np.float64) + coef[2])[None, :]
-    pred = rows + cols
-    with np.errstate(divide="ignore"):
-        return np.where(pred > 0, 1.0 / pred, 0.0).astype(np.float32)
-
-
-def normalise_depth(depth_m: np.ndarray, mode: str = "max") -> np.ndarray:
-    """Depth in [0, 1] for the network; invalid pixels stay 0.
-
-    ``max`` divides by the maximum valid depth, as the report does. ``height`` gives the height
-    above the fitted table plane over ``HEIGHT_RANGE_M``: a towel a few millimetres thick is a
-    fraction of a percent of the depth at 1.6 m, lost in the 8-bit edge and contour channels,
-    but fills many grey levels as height. ``plane`` is the same height above a plane fitted in
-    inverse depth (:func:`table_plane_inverse`): exact for a tilted camera, robust to the floor past
-    the table's edge and to objects on it.
-    """
-    if mode == "max":
-        return (depth_m / float(depth_m.max())).astype(np.float32)
-    if mode == "height":
-        valid = depth_m > 0
-        hgt = (table_plane(depth_m) - depth_m) / HEIGHT_RANGE_M
-        return np.where(valid, np.clip(hgt, 0.0, 1.0), 0.0).astype(np.float32)
-    if mode == "plane":
-        valid = depth_m > 0
-        plane = table_plane_inverse(depth_m)
-        hgt = (plane - depth_m) / HEIGHT_RANGE_M
-        return np.where(valid & (plane > 0), np.clip(hgt, 0.0, 1.0), 0.0).astype(np.float32)
-    raise ValueError(f"unknown depth normalisation {mode!r}; choose one of {', '.join(DEPTH_NORMS)}")
-
-
 @dataclass
 class DataConfig:
     crop: CropBox | None
@@ -164,6 +72,12 @@ class DataConfig:
     scale_aug: float = 0.0
     warp_aug: float = 0.0
     noise_aug: float = 0.0
+
+    @property
+    def spec(self) -> PreprocessSpec:
+        """The preprocessing part (what a checkpoint stores and the live detector applies)."""
+        return PreprocessSpec(crop=self.crop, input_size=self.input_size, channels=self.channels,
+                              depth=self.depth, depth_norm=self.depth_norm)
 
 
 def augment(image: np.ndarray, corners: np.ndarray, rng: np.random.Generator, rotate_deg: float,
@@ -273,32 +187,37 @@ class CornerDataset(Dataset):
         """Raw cropped sample: image (depth in [0,1] HxW, or RGB HxWx3 in [0,1]), corners, RGB uint8."""
         return self._load_files(self.files[idx])
 
+    def _read_files(self, f: SampleFiles) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+        """The sample's cropped depth (metres; None in RGB mode), RGB (RGB mode only) and corners."""
+        depth = read_depth(f.depth, self.cfg.crop) if self.cfg.depth else None
+        rgb = None if self.cfg.depth else read_rgb(f.rgb, self.cfg.crop)
+        _, corners = read_corners_csv(f.csv, shape=(depth if depth is not None else rgb).shape[:2])
+        return depth, rgb, corners
+
     def _load_files(self, f: SampleFiles) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        rgb = None
-        if self.cfg.depth:
-            image = normalise_depth(read_depth(f.depth, self.cfg.crop), self.cfg.depth_norm)
-        else:
-            rgb = read_rgb(f.rgb, self.cfg.crop)
-            image = rgb.astype(np.float32) / 255.0
-        _, corners = read_corners_csv(f.csv, shape=image.shape[:2])
-        return image, corners, rgb
+        depth, rgb, corners = self._read_files(f)
+        return crop_and_normalise(depth, self.cfg.spec, rgb).image, corners, rgb
+
+    def preprocessed(self, idx: int):
+        """Sample ``idx`` through :func:`data.preprocess.preprocess` without augmentation (for pictures)."""
+        depth, rgb, corners = self._read_files(self.files[idx])
+        return preprocess(depth, self.cfg.spec, rgb=rgb, corners=corners)
 
     def __getitem__(self, idx: int) -> dict:
         cfg = self.cfg
-        image, corners, _ = self.load(idx)
+        depth, rgb, corners = self._read_files(self.files[idx])
+        aug = None
         if cfg.augment:
             rng = np.random.default_rng([cfg.seed, self.epoch, idx])
-            image, corners = augment(image, corners, rng, cfg.rotate, cfg.scale_aug, cfg.warp_aug, cfg.noise_aug)
-        if cfg.depth:
-            chans = make_channels(image if image.ndim == 2 else image[:, :, 0], cfg.channels)
-        else:
-            chans = image if image.ndim == 3 else image[:, :, None]
-        chans, corners = T.trim_excess(chans, corners)
-        geom = T.letterbox_geometry(chans.shape[:2], cfg.input_size)
-        x = T.letterbox(chans.astype(np.float32), geom)
+
+            def aug(image: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                return augment(image, corners, rng, cfg.rotate, cfg.scale_aug, cfg.warp_aug, cfg.noise_aug)
+
+        p = preprocess(depth, cfg.spec, rgb=rgb, corners=corners, augment=aug)
+        geom, corners = p.geom, p.corners
         target = gaussian_heatmap(geom.to_input(corners), (geom.size, geom.size), cfg.sigma * geom.scale)
         return {
-            "image": torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1))),
+            "image": p.x,
             "target": torch.from_numpy(target)[None],
             "corners": torch.from_numpy(corners.astype(np.float32)),
             "geom": torch.from_numpy(geom.as_array()),

@@ -31,6 +31,7 @@ from data.format import (
 )
 from data.render import Camera, render, shade_rgb, tape_footprint
 from data.sensor import SensorParams, apply_sensor
+from data.synthetic_common import _low_sat_colour, _round, labels_from_render
 
 GENERATOR_VERSION = "1.1"  # 1.1: triangular RGB noise (depth and labels as in 1.0)
 STATE_DIR = ".synthetic"  # run parameters, per-sample records and partial files, for --resume
@@ -84,15 +85,6 @@ def _split(params: GenParams) -> tuple[list[int], list[int]]:
     return train, val
 
 
-def _low_sat_colour(rng: np.random.Generator, hue: tuple[float, float], sat: tuple[float, float],
-                    val: tuple[float, float]) -> np.ndarray:
-    """An RGB colour (0..255 floats) from HSV ranges (hue in degrees)."""
-    import colorsys
-
-    r, g, b = colorsys.hsv_to_rgb(rng.uniform(*hue) / 360.0, rng.uniform(*sat), rng.uniform(*val))
-    return np.array([r, g, b]) * 255.0
-
-
 def _make_cloth(params: GenParams, kind: str, length: float, width: float, tape: float,
                 rng: np.random.Generator) -> Cloth:
     if params.engine == "procedural":
@@ -104,22 +96,6 @@ def _make_cloth(params: GenParams, kind: str, length: float, width: float, tape:
 
         return make_physics(kind, length, width, tape, rng, params.physics_spacing, params.physics_timestep)
     raise ValueError(f"unknown engine {params.engine!r}; expected physics or procedural")
-
-
-def labels_from_render(tape: np.ndarray, min_px: int, crop=DEFAULT_CROP) -> tuple[np.ndarray, np.ndarray]:
-    """Centroid (row, col) in crop pixels of each tape's seen pixels inside the crop; NaN when < min_px.
-
-    Returns the (4, 2) labels and the (4,) pixel counts inside the crop.
-    """
-    win = tape[crop.top:crop.top + crop.height, crop.left:crop.left + crop.width]
-    pts = np.full((4, 2), np.nan)
-    counts = np.zeros(4, np.int64)
-    for k in range(4):
-        rr, cc = np.nonzero(win == k)
-        counts[k] = len(rr)
-        if len(rr) >= min_px:
-            pts[k] = (rr.mean(), cc.mean())
-    return pts, counts
 
 
 def generate_sample(params: GenParams, index: int) -> tuple[dict, dict]:
@@ -196,19 +172,6 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
         },
     }
     return {"depth": depth, "rgb": rgb, "labels": labels, "render": rend, "cloth": cloth, "camera": cam}, meta
-
-
-def _round(obj):
-    """Round floats in a nested structure so meta.json is compact and stable."""
-    if isinstance(obj, float):
-        return round(obj, 6)
-    if isinstance(obj, dict):
-        return {k: _round(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_round(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _round(obj.item())
-    return obj
 
 
 # --- writing ------------------------------------------------------------------

@@ -162,7 +162,7 @@ def _second_cloth(params, cam: Camera, towel_xy: np.ndarray, towel_r: float, rng
 def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> tuple[dict, dict]:
     """One draw of the wide profile: arrays (depth, rgb, labels, render, cloth, camera) and the meta record."""
     from data.sensor import apply_family, family_params
-    from data.synthetic import _low_sat_colour, _round, labels_from_render
+    from data.synthetic_common import _low_sat_colour, _round, labels_from_render
 
     w = WideParams.from_overrides(params.wide)
     crop = DEFAULT_CROP

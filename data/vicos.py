@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from data.convert import Sample, positional_names
 from data.format import DatasetError, natural_key, read_json_object, read_raw_array, read_rgb
+from data.interop import Sample, positional_names
 
 KINDS = ("rgb", "depth", "mask")
 RGB_SUFFIXES = (".jpg", ".jpeg", ".png")

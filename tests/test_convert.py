@@ -14,7 +14,7 @@ import pytest
 from data import convert
 from data.coco import read_coco
 from data.dataset import list_samples
-from data.format import COLORS, DatasetError, read_corners_csv, read_raw_array, read_rgb, write_rgb_png
+from data.format import COLORS, DatasetError, corner_names, read_corners_csv, read_raw_array, read_rgb, write_rgb_png
 
 SRC_SHAPE = (120, 160)  # full-resolution frame of the tiny ViCoS tree
 OUT_SIZE = (60, 80)  # --size: exactly half, so expected points are easy to state
@@ -116,7 +116,7 @@ def test_vicos_corners_directions_depth(vicos, capsys):
         for i, (x1, y1, x2, y2) in enumerate(src_pts):
             want, want_dir = expected(x1, y1), expected(x2, y2)
             c = side["corners"][i]
-            assert c["name"] == names[i] == convert.corner_names(1)[i]
+            assert c["name"] == names[i] == corner_names(1)[i]
             assert np.abs(np.array(c["point"]) - want).max() <= TOL
             assert np.abs(np.array(c["direction"]) - want_dir).max() <= TOL
             inside = 0 <= want[0] < OUT_SIZE[0] and 0 <= want[1] < OUT_SIZE[1]
@@ -221,7 +221,7 @@ def test_coco_to_report(tmp_path):
     assert names == list(COLORS)
     np.testing.assert_allclose(pts, [[20, 10], [40.25, 30.5], [np.nan, np.nan], [100, 150]])
     names, pts = read_corners_csv(out / "val_dataset" / "image1.csv", shape=None)
-    assert names == convert.corner_names(1)  # two towels: their corners in order, empty extra rows dropped
+    assert names == corner_names(1)  # two towels: their corners in order, empty extra rows dropped
     np.testing.assert_allclose(pts, [[6, 5], [8, 7], [10, 9], [12, 11], [60, 50]])
     assert read_sources(out)["keypoints.json:a.png"]["name"] == "image0"
 
@@ -232,7 +232,7 @@ def test_round_trip_report_coco_report_is_lossless(vicos, tmp_path):
     back = tmp_path / "back"
     convert.convert(report, "report", "coco", coco, size="none", progress=False)
     doc = json.loads((coco / "train.json").read_text())
-    assert doc["categories"][0]["keypoints"] == convert.corner_names(1)
+    assert doc["categories"][0]["keypoints"] == corner_names(1)
     ann = doc["annotations"][0]
     assert len(ann["keypoints"]) == 15 and set(ann["keypoints"][2::3]) <= {0, 2} and len(ann["directions"]) == 15
     assert all("depth_file_name" in im and im["file_name"].endswith(".png") for im in doc["images"])

@@ -10,7 +10,6 @@ import torch
 
 from data.dataset import CornerDataset
 from data.format import atomic_write_bytes
-from data.transforms import letterbox_geometry, trim_excess
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
 from utils.engine import EvalResult, EvalSettings, evaluate
 from utils.metrics import f1_at, format_f1_line, format_report_line
@@ -27,7 +26,8 @@ def save_pictures(ds, result, out_dir: str, split: str) -> int:
     out.mkdir(parents=True, exist_ok=True)
     warned = False
     for i, f in enumerate(ds.files):
-        depth01, corners, rgb = ds.load(i)
+        p = ds.preprocessed(i)  # the frame the network saw: cropped, normalised, trimmed
+        depth01, corners, rgb = p.depth01, p.corners, p.rgb
         if ds.cfg.depth and f.rgb is not None:
             try:
                 from data.format import read_rgb
@@ -40,12 +40,8 @@ def save_pictures(ds, result, out_dir: str, split: str) -> int:
             print(f"warning: no RGB image for {f.name} (and maybe others) in {ds.split_dir}; "
                   f"the third panel shows depth", file=sys.stderr)
             warned = True
-        if depth01.ndim == 3:
-            depth01 = depth01.mean(axis=2)
-        depth01, corners = trim_excess(depth01, corners)  # the frame the network saw
-        shape = depth01.shape[:2]
-        geom = letterbox_geometry(shape, ds.cfg.input_size)
-        heat = heatmap_to_image_frame(result.heatmaps[i], geom, shape)
+        shape = p.shape
+        heat = heatmap_to_image_frame(result.heatmaps[i], p.geom, shape)
         if rgb is not None:
             rgb = rgb[:shape[0], :shape[1]]
         pic = output_panel(depth01, heat, rgb, result.peaks[i][0], corners)

@@ -3,7 +3,8 @@
 The graph takes the checkpoint's input (batch, C, S, S) float32 with a dynamic batch
 axis and returns the last stack's heatmap (batch, 1, S, S). The preprocessing stays
 with the checkpoint (``realtime.py --backend onnx`` reads it from there); it is also
-written into the model's metadata for reference.
+written into the model's metadata for reference. :func:`onnx_input` turns a frame into
+the graph's input through :func:`data.preprocess.preprocess`, the dataset's own path.
 """
 
 from __future__ import annotations
@@ -18,6 +19,15 @@ import numpy as np
 import torch
 
 OPSET = 17  # supported by every onnxruntime since 1.11
+
+
+def onnx_input(depth_m: np.ndarray, spec, rgb: np.ndarray | None = None) -> np.ndarray:
+    """The exported graph's input (1, C, S, S) float32 for one frame, by the checkpoint's ``spec``
+    (a :class:`data.preprocess.PreprocessSpec`)."""
+    from data.preprocess import preprocess
+
+    x = preprocess(depth_m, spec, rgb=rgb).x[None]
+    return np.ascontiguousarray(x.numpy(), dtype=np.float32)
 
 
 class LastHeatmap(torch.nn.Module):
@@ -50,7 +60,8 @@ def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: b
                           do_constant_folding=True)
     proto = onnx.load_from_string(buf.getvalue())
     meta = {"crop": str(spec.crop) if spec.crop is not None else "none", "input_size": str(spec.input_size),
-            "channels": spec.channels, "depth": str(spec.depth), "source_checkpoint": Path(ckpt).name}
+            "channels": spec.channels, "depth": str(spec.depth), "depth_norm": spec.depth_norm,
+            "source_checkpoint": Path(ckpt).name}
     for k, v in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, v

@@ -5,13 +5,12 @@ ranked corners in the crop and full frame, with a median depth and a pinhole 3-D
 point each. The preprocessing is the dataset's own (crop, normalise, channels, trim,
 letterbox), read from the checkpoint's stored configuration.
 
-``python -m utils.inference --bench`` measures latency per frame for each precision
-and backend (the README's table).
+``python -m utils.latency --bench`` (formerly ``python -m utils.inference --bench``, which still
+forwards there) measures latency per frame for each precision and backend (the README's table).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -22,10 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from data.channels import make_channels
-from data.dataset import normalise_depth
-from data.format import CropBox, DatasetError, crop_frame
-from data.transforms import Letterbox, letterbox, letterbox_geometry, trim_excess
+from data.format import DatasetError
+from data.preprocess import PreprocessSpec, preprocess
+from data.transforms import Letterbox
 from utils.metrics import find_peaks_torch
 
 # OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
@@ -36,34 +34,7 @@ STAGES = ("preprocess", "network", "peaks")
 Network = Callable[[torch.Tensor], torch.Tensor]  # (B, C, S, S) input -> (B, 1, S, S) heatmap
 
 
-@dataclass(frozen=True)
-class InputSpec:
-    """The preprocessing a checkpoint was trained with."""
-
-    crop: CropBox | None
-    input_size: int
-    channels: str = "dec"
-    depth: bool = True
-    depth_norm: str = "max"
-
-    @classmethod
-    def from_data_config(cls, data_config: dict) -> InputSpec:
-        crop = data_config.get("crop")
-        return cls(crop=crop if isinstance(crop, CropBox) or crop is None else CropBox.parse(str(crop)),
-                   input_size=int(data_config["input_size"]), channels=str(data_config.get("channels", "dec")),
-                   depth=bool(data_config.get("depth", True)),
-                   depth_norm=str(data_config.get("depth_norm", "max")))
-
-    @property
-    def in_channels(self) -> int:
-        from data.channels import input_channels
-
-        return input_channels(self.channels) if self.depth else 3
-
-    @property
-    def offset(self) -> tuple[int, int]:
-        """Crop-frame (0, 0) in full-frame pixels."""
-        return (self.crop.top, self.crop.left) if self.crop is not None else (0, 0)
+InputSpec = PreprocessSpec  # the preprocessing a checkpoint was trained with: one class, data/preprocess.py
 
 
 @dataclass
@@ -169,29 +140,10 @@ def percentile_ms(values: Sequence[float], q: float) -> float:
 
 # --- preprocessing -----------------------------------------------------------------
 def prepare(depth_m: np.ndarray, rgb: np.ndarray | None, spec: InputSpec) -> Prepared:
-    """Crop, normalise, build channels, trim and letterbox one frame exactly as the dataset does."""
-    depth = np.ascontiguousarray(crop_frame(np.asarray(depth_m, dtype=np.float32), spec.crop, "depth frame"))
-    rgb_c = None if rgb is None else np.ascontiguousarray(crop_frame(rgb, spec.crop, "RGB frame"))
-    if rgb_c is not None and rgb_c.shape[:2] != depth.shape:
-        rgb_c = None  # unregistered colour cannot be drawn on, nor fed to the network
-    none = np.zeros((0, 2))
-    if spec.depth:
-        # a frame with no valid reading gives an all-zero input instead of a division by zero
-        depth01 = normalise_depth(depth, spec.depth_norm) if depth.max() > 0 else np.zeros_like(depth)
-        chans = make_channels(depth01, spec.channels)
-    else:
-        if rgb_c is None:
-            raise DatasetError("the checkpoint was trained on RGB (depth False) but the source gives no "
-                               "registered RGB frame")
-        chans = rgb_c.astype(np.float32) / 255.0
-        depth01 = chans.mean(axis=2)
-    chans, _ = trim_excess(chans, none)
-    shape = chans.shape[:2]
-    geom = letterbox_geometry(shape, spec.input_size)
-    x = letterbox(chans.astype(np.float32), geom)
-    x_t = torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None]
-    return Prepared(x=x_t, geom=geom, depth_m=depth[:shape[0], :shape[1]], depth01=depth01[:shape[0], :shape[1]],
-                    rgb=None if rgb_c is None else rgb_c[:shape[0], :shape[1]])
+    """Crop, normalise, build channels, trim and letterbox one frame: :func:`data.preprocess.preprocess`,
+    the dataset's own path, with a batch axis."""
+    p = preprocess(depth_m, spec, rgb=rgb)
+    return Prepared(x=p.x[None], geom=p.geom, depth_m=p.depth_m, depth01=p.depth01, rgb=p.rgb)
 
 
 # --- networks ------------------------------------------------------------------------
@@ -394,109 +346,9 @@ class LatencyLog:
         return "; ".join(parts) + f"; {fps:.1f} fps"
 
 
-# --- benchmark ----------------------------------------------------------------------
-def synthetic_frame(seed: int = 0) -> np.ndarray:
-    """A full 480x640 depth frame (metres): table plane, a raised towel, some missing readings."""
-    rng = np.random.default_rng(seed)
-    rows, cols = np.mgrid[0:480, 0:640].astype(np.float32)
-    depth = 1.1 + 0.0002 * rows + rng.normal(0, 0.002, (480, 640)).astype(np.float32)
-    towel = (np.abs(rows - 250) + 0.6 * np.abs(cols - 330)) < 110
-    depth[towel] -= 0.03
-    depth[rng.random((480, 640)) < 0.01] = 0.0
-    return depth.astype(np.float32)
-
-
-def bench(ckpt: str | None, frames: int, precisions: Sequence[str], backends: Sequence[str],
-          warmup: int = 2, features: int = 256, input_size: int = 495) -> list[dict]:
-    """Latency per frame (ms, p50/p95 per stage) and fps for each backend x precision."""
-    import tempfile
-
-    from utils.export import export_onnx
-
-    with tempfile.TemporaryDirectory() as tmp:
-        if ckpt is None:
-            ckpt = str(Path(tmp) / "report_size.pth")
-            save_report_size_checkpoint(ckpt, features, input_size)
-        onnx_path = Path(tmp) / "model.onnx"
-        if "onnx" in backends:
-            export_onnx(ckpt, onnx_path, verify=False)
-        depth = synthetic_frame()
-        rows = []
-        for backend in backends:
-            for precision in (precisions if backend in ("torch", "compiled") else ["fp32"]):
-                # "compiled": the torch backend with torch.compile (its compilation is in the warm-up)
-                det = CornerDetector.from_checkpoint(ckpt, backend="torch" if backend == "compiled" else backend,
-                                                     onnx_path=onnx_path, precision=precision,
-                                                     compile=backend == "compiled")
-                for _ in range(warmup):
-                    det.detect(depth)
-                log = LatencyLog()
-                t0 = time.perf_counter()
-                for _ in range(frames):
-                    log.add(det.detect(depth).timings)
-                wall = time.perf_counter() - t0
-                row = {"backend": backend, "precision": precision, "frames": frames, "fps": frames / wall}
-                for s, v in log.stages.items():
-                    row[f"{s}_p50"], row[f"{s}_p95"] = percentile_ms(v, 50), percentile_ms(v, 95)
-                rows.append(row)
-                print(f"{backend}/{precision}: " + log.summary(wall), file=sys.stderr)
-    return rows
-
-
-def save_report_size_checkpoint(path: str | Path, features: int = 256, input_size: int = 495) -> None:
-    """A randomly initialised checkpoint of the report's model size (timing does not depend on weights)."""
-    from models.hourglass import build_model
-    from utils.checkpoint import save_checkpoint
-    from utils.config import Config
-
-    cfg = Config(features=features, input_size=input_size)
-    torch.manual_seed(0)
-    model = build_model(cfg.model_config())
-    save_checkpoint(path, {"model_state_dict": model.state_dict(), "model_config": cfg.model_config(),
-                           "data_config": cfg.data_config()})
-
-
-def bench_table(rows: list[dict]) -> str:
-    """Markdown table of :func:`bench` rows."""
-    head = ("| backend | precision | preprocess p50 / p95 (ms) | network p50 / p95 (ms) | peaks p50 / p95 (ms) "
-            "| total p50 / p95 (ms) | throughput |")
-    lines = [head, "|" + "---|" * 7]
-    for r in rows:
-        cells = [f"{r[f'{s}_p50']:.1f} / {r[f'{s}_p95']:.1f}" for s in (*STAGES, "total")]
-        lines.append(f"| {r['backend']} | {r['precision']} | " + " | ".join(cells) + f" | {r['fps']:.1f} fps |")
-    return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(allow_abbrev=False, prog="python -m utils.inference",
-                                 description="Latency benchmark of the detector")
-    ap.add_argument("--bench", action="store_true", help="run the benchmark (the only action)")
-    ap.add_argument("--ckpt", default=None, help="checkpoint (default: random weights of the report's size)")
-    ap.add_argument("--frames", type=int, default=10, help="timed frames per configuration")
-    ap.add_argument("--precisions", default="fp32,bf16", help="torch precisions, comma separated")
-    ap.add_argument("--backends", default="torch,onnx",
-                    help="backends, comma separated: torch, onnx, compiled (torch + torch.compile)")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
-    ap.add_argument("--features", type=int, default=256, help="without --ckpt: model width")
-    ap.add_argument("--input_size", type=int, default=495, help="without --ckpt: network input side")
-    args = ap.parse_args(argv)
-    if not args.bench:
-        ap.error("nothing to do; pass --bench")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    rows = bench(args.ckpt, args.frames, args.precisions.split(","), args.backends.split(","),
-                 features=args.features, input_size=args.input_size)
-    import os
-    import platform
-
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
-               platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
-    what = args.ckpt or f"random weights, features {args.features}, input {args.input_size}"
-    print(f"{time.strftime('%Y-%m-%d')}, {cpu}, {os.cpu_count()} cores, torch {torch.__version__} "
-          f"({torch.get_num_threads()} threads), load average {os.getloadavg()[0]:.1f}; {what}")
-    print(bench_table(rows))
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    # the latency benchmark moved to utils/latency.py; ``python -m utils.inference --bench`` still runs it
+    # (by module name, not by import: utils.latency imports this module)
+    import runpy
+
+    runpy.run_module("utils.latency", run_name="__main__", alter_sys=True)

@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 from data.format import depth_to_metres
+from utils.frames import Frame, Source
 from utils.inference import Detection, percentile_ms
 from utils.ros_client import RosClient, connect, stamp_seconds
-from utils.sources import Frame, Source
 
 # what openni2_launch publishes for an Xtion (`roslaunch openni2_launch openni2.launch depth_registration:=true`)
 DEPTH_TOPIC = "/camera/depth_registered/image_raw"  # registered to the RGB camera: 16UC1 mm (or 32FC1 m)

@@ -12,46 +12,19 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from data.format import DEPTH_SUFFIXES, DatasetError, depth_to_metres, natural_key, read_raw_array, read_rgb
+from utils.frames import Frame, Source, SourceError
 
 SPLIT_DIRS = ("train_dataset", "val_dataset")
 NO_OPENNI = ("camera:N needs OpenCV built with the OpenNI2 backend (this build has none: "
              "cv2.videoio_registry.hasBackend(cv2.CAP_OPENNI2) is False). Build opencv with "
              "-DWITH_OPENNI2=ON, or run the camera driver under ROS and use --source ros, or record a bag "
              "and use --source rosbag:PATH.")
-
-
-class SourceError(DatasetError):
-    """A source cannot be opened or read; the message says why and what to do."""
-
-
-@dataclass
-class Frame:
-    index: int  # position in the source
-    t: float  # seconds: sensor stamp (bags, ROS), file time (folders) or wall clock (cameras)
-    depth_m: np.ndarray  # float32 metres, 0 = no reading
-    rgb: np.ndarray | None = None  # uint8 HxWx3 RGB registered to the depth
-    name: str = ""
-    header: Any = None  # live ROS: the depth message's header (stamp, frame_id), copied into the outputs
-
-
-class Source:
-    """Iterable of frames; ``intrinsics`` is (fx, fy, cx, cy) when the source knows them."""
-
-    description = "source"
-    intrinsics: tuple[float, float, float, float] | None = None
-
-    def __iter__(self) -> Iterator[Frame]:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        """Release devices and subscriptions (no-op for files)."""
 
 
 # --- folders ------------------------------------------------------------------------
