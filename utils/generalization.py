@@ -308,7 +308,7 @@ def load_column(label: str, path: str, device: str, precision: str, batch_size: 
     from utils.evaluate import load_evaluator
 
     ckpt = read_checkpoint(path)  # a clear CheckpointError for a missing or broken file
-    cfg = Config(ckpt=path, device=device, precision=precision, batch_size=batch_size, workers=0)
+    cfg = Config(train=False, ckpt=path, device=device, precision=precision, batch_size=batch_size, workers=0)
     col = Column(label, path, load_evaluator(cfg, set()), checkpoint_warnings(path, ckpt, held_out))
     return col
 
