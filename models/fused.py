@@ -41,7 +41,10 @@ class _Conv:
     def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None, conv: nn.Conv2d, dtype: torch.dtype,
                  relu: bool = False):
         self.w = weight.detach().to(dtype).contiguous(memory_format=CL)
-        self.b = None if bias is None else bias.detach().to(dtype)
+        # oneDNN adds a fp32 bias in its fp32 accumulator (no rounding to bf16 first); the fused addition
+        # takes the input's dtype only
+        self.b = None if bias is None else bias.detach().float()
+        self.b_low = None if bias is None else bias.detach().to(dtype)
         self.args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
         self.unary = "relu" if relu else "none"
 
@@ -54,12 +57,12 @@ class _Conv:
 
     def add_into(self, other: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """``other += conv(x)`` in one pass (oneDNN's sum post-op); returns ``other``."""
-        return torch.ops.mkldnn._convolution_pointwise_.binary(other, x, self.w, self.b, *self.args, "add", None,
+        return torch.ops.mkldnn._convolution_pointwise_.binary(other, x, self.w, self.b_low, *self.args, "add", None,
                                                                 None, [], None)
 
     def add(self, x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
         """``conv(x) + other`` as a new tensor, in one pass."""
-        return torch.ops.mkldnn._convolution_pointwise.binary(x, other, self.w, self.b, *self.args, "add", None,
+        return torch.ops.mkldnn._convolution_pointwise.binary(x, other, self.w, self.b_low, *self.args, "add", None,
                                                                None, [], None)
 
 
