@@ -179,8 +179,9 @@ def prepare(depth_m: np.ndarray, rgb: np.ndarray | None, spec: InputSpec) -> Pre
 def torch_network(model: torch.nn.Module, precision: str, device: torch.device, compile: bool = False) -> Network:
     """Callable running the last stack of ``model`` under inference mode and autocast.
 
-    ``compile``: the folded model through ``torch.compile`` (``utils.runtime.compiled_inference``);
-    the first frame then takes tens of seconds.
+    bf16 on the CPU runs the eager fast path instead (``models.fused.FusedHourglass``: BatchNorm folded,
+    oneDNN-fused convolutions, fp32 heads). ``compile``: the folded model through ``torch.compile``
+    (``utils.runtime.compiled_inference``); the first frame then takes tens of seconds.
     """
     from models.hourglass import inference_kwargs
     from utils.runtime import autocast, compiled_inference, memory_format
@@ -188,6 +189,13 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
     if compile:
         fast = compiled_inference(model, precision, device)
         return lambda x: fast(x)[-1].float()
+    from models import fused
+    from models.hourglass import StackedHourglass
+
+    if precision == "bf16" and device.type == "cpu" and isinstance(model, StackedHourglass) and fused.available():
+        # the eager fast path: BatchNorm folded, oneDNN-fused convolutions, bf16 channels_last, fp32 heads
+        net = fused.FusedHourglass(model.eval())
+        return lambda x: net(x)[-1]
     mem = memory_format(precision, device)
     model = model.eval().to(device).to(memory_format=mem)
     kw = inference_kwargs(model)
