@@ -86,7 +86,8 @@ def peer_input(size: int) -> int:
 
 def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.device) -> Callable[[], object]:
     """One batch-1 inference call. Modes: fp32; bf16/fp16 (autocast, channels_last, as evaluate runs);
-    fast (BatchNorm folded, weights and input in bf16 (CPU) / fp16 (CUDA), channels_last)."""
+    fast (BatchNorm folded, weights and input in bf16 (CPU) / fp16 (CUDA), channels_last); fused (CPU:
+    ``models.fused.FusedHourglass``, what the detector runs in bf16; None for the peer); compiled."""
     m = copy.deepcopy(model).eval().to(device)
     x = torch.randn(1, 3, size, size, device=device)
     kw = inference_kwargs(m)  # ours runs as the detector does: the last stack's heatmap only
@@ -111,6 +112,16 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
             return None
         run_c.compile_s = time.perf_counter() - t0
         return run_c
+    if mode == "fused":  # the eager CPU fast path (models.fused): ours only
+        from models.fused import FusedHourglass, available
+
+        if not isinstance(m, StackedHourglass) or device.type != "cpu" or not available():
+            return None
+        net_f = FusedHourglass(m)
+
+        def run_fused():
+            return net_f(x)
+        return run_fused
     if mode == "fast":
         dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
         if isinstance(m, StackedHourglass):
@@ -179,7 +190,7 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
         flops = count_flops(ours, size)
         pflops = count_flops(peer, psize) if peer is not None else None
         if device.type == "cpu":
-            modes = ["fp32", "bf16", "fast"]
+            modes = ["fp32", "bf16", "fast", "fused"]
         else:
             modes = ["fp32", "fp16", "bf16", "fast"] if torch.cuda.is_bf16_supported() else ["fp32", "fp16", "fast"]
         if args.compile:
@@ -191,7 +202,7 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
                 continue
             fns[f"ours {mode}"] = f
             info[f"ours {mode}"] = ("ours", mode, size, flops)
-            if peer is not None and mode != "fast":  # the peer has no BatchNorm folding of its own
+            if peer is not None and mode not in ("fast", "fused"):  # the peer has no folding of its own
                 f = forward_fn(peer, psize, mode, device)
                 if f is not None:
                     fns[f"peer {mode}"] = f
@@ -210,13 +221,13 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
             note = "peer input padded to a multiple of 64" if who == "peer" and s != size else ""
             if mode == "compiled":
                 note = "; ".join(x for x in (note, f"compiled in {fns[k].compile_s:.0f} s") if x)
-            prec = {"fast": f"{half} folded", "compiled": f"{auto} compiled"}.get(mode, mode)
+            prec = {"fast": f"{half} folded", "fused": "bf16 fused", "compiled": f"{auto} compiled"}.get(mode, mode)
             gf = fl / (m / 1e3) / 1e9 if fl else None
             rows.append(Row("inference", f"{who} {prec}", s, 1, prec, m, p, len(t), gf, "GFLOP/s", note,
                             {"gflop": fl / 1e9 if fl else None}))
         for mode in modes:
             base = "peer fp16" if mode == "fast" and device.type == "cuda" else (
-                "peer bf16" if mode == "fast" else f"peer {mode}")  # compiled: against the compiled peer
+                "peer bf16" if mode in ("fast", "fused") else f"peer {mode}")  # compiled: the compiled peer
             if base in med and f"ours {mode}" in med:
                 r = med[f"ours {mode}"] / med[base]
                 rows.append(Row("inference", f"ours/peer {mode}", size, 1, mode, math_nan(), math_nan(), 0, r,
@@ -227,12 +238,13 @@ def math_nan() -> float:
     return float("nan")
 
 
-def train_step_fn(size: int, batch: int, precision: str, device: torch.device) -> Callable[[], object]:
+def train_step_fn(size: int, batch: int, precision: str, device: torch.device,
+                  features: int = FULL_MODEL["features"]) -> Callable[[], object]:
     """One RMSprop step of the full model on random data (the loop of utils.engine.train_one_epoch)."""
     from utils.runtime import autocast, memory_format
 
     mem = memory_format(precision, device)
-    model = build_model(FULL_MODEL).to(device).to(memory_format=mem).train()
+    model = build_model({**FULL_MODEL, "features": features}).to(device).to(memory_format=mem).train()
     opt = torch.optim.RMSprop(model.parameters(), lr=5e-4)
     x = torch.rand(batch, 3, size, size, device=device).contiguous(memory_format=mem)
     target = torch.rand(batch, 1, size, size, device=device) * 0.1
@@ -262,6 +274,59 @@ def bench_training(args, device: torch.device, rows: list[Row]) -> dict:
                                 "samples/s"))
                 del f
     return rates
+
+
+# the shipped model's recipe (README): 128 features, input 256, batch 4, bf16; 312 training + 88 validation samples
+RECIPE = {"features": 128, "input": 256, "batch": 4, "train": 312, "val": 88}
+
+
+def eval_batch_fn(size: int, batch: int, precision: str, device: torch.device, features: int) -> Callable[[], object]:
+    """One evaluation batch as ``utils.engine.evaluate`` runs it (autocast, channels_last, all stacks, loss)."""
+    from utils.runtime import autocast, memory_format
+
+    mem = memory_format(precision, device)
+    model = build_model({**FULL_MODEL, "features": features}).to(device).to(memory_format=mem).eval()
+    x = torch.rand(batch, 3, size, size, device=device).contiguous(memory_format=mem)
+    target = torch.rand(batch, 1, size, size, device=device) * 0.1
+
+    def run():
+        with torch.inference_mode(), autocast(precision, device):
+            out = model(x)
+        return heatmap_loss(out, target).item()
+    return run
+
+
+def bench_recipe(args, device: torch.device, rows: list[Row]) -> None:
+    """The shipped recipe's training step and evaluation batch (for issue 16's epoch target), interleaved."""
+    prec = resolve_precision("auto", device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    size, batch, feat = RECIPE["input"], RECIPE["batch"], RECIPE["features"]
+    fns = {"step": train_step_fn(size, batch, prec, device, feat),
+           "eval": eval_batch_fn(size, batch, prec, device, feat)}
+    ts = time_interleaved(fns, args.train_reps, warmup=args.warmup, sync=sync)
+    for k, case in (("step", f"recipe step ({feat} features)"), ("eval", f"recipe eval batch ({feat} features)")):
+        m, p = _stats(ts[k])
+        rows.append(Row("training", case, size, batch, prec, m, p, len(ts[k]), batch / (m / 1e3), "samples/s"))
+
+
+def bench_conv_peak(args, rows: list[Row]) -> None:
+    """The fastest convolution of the network (3x3, 128 -> 128 channels at 124 x 124, bf16 channels_last,
+    oneDNN), as a measured peak: the inference and training rows are read as fractions of it."""
+    import torch.nn.functional as F
+
+    c, s = 128, 124
+    dtype = torch.bfloat16 if cpu_has_fast_bf16() else torch.float32
+    x = torch.randn(1, c, s, s).to(dtype).contiguous(memory_format=torch.channels_last)
+    w = (torch.randn(c, c, 3, 3) * 0.03).to(dtype).contiguous(memory_format=torch.channels_last)
+
+    def run():
+        with torch.inference_mode():
+            return F.conv2d(x, w, padding=1)
+    t = time_interleaved({"c": run}, args.reps, warmup=args.warmup)["c"]
+    m, p = _stats(t)
+    flop = 2 * s * s * c * c * 9
+    rows.append(Row("peak", "conv 3x3 128->128 at 124 (measured peak)", s, 1, str(dtype).split(".")[-1], m, p,
+                    len(t), flop / (m / 1e3) / 1e9, "GFLOP/s", "the network's best-shaped convolution"))
 
 
 def _loader_dataset(root: Path, n: int) -> Path:
@@ -416,7 +481,19 @@ def cpu_peak_gflops(cores: int) -> dict:
     return {"ghz": ghz, "fp32": cores * ghz * 64, "bf16_amx": cores * ghz * 1024 if "amx_bf16" in flags else None}
 
 
+ISSUE16 = {  # issue 16's targets (the README's speed section)
+    "train": 12.0,  # training step, 256 px, batch 4, bf16, 256 features: samples/s, at least
+    "epoch": 15.0,  # an epoch of the shipped recipe, data and validation included: s, at most
+    "eager": 90.0,  # inference 495, eager, --precision auto, folded: ms, at most
+    "compiled": 60.0,  # inference 495, --compile: ms, at most
+    "ratio": 0.8,  # ours / peer, eager bf16, same input and precision: at most
+    "peaks": 2.0,  # peak finding at 495, batched, per image: ms, at most
+}
+
+
 def check_targets(rows: list[Row]) -> list[dict]:
+    """Issue 16's targets, each MET, MISSED or not measured in this run, with the peer's figure beside ours
+    where the peer runs the same thing, then the memory targets."""
     def get(section, case, size, batch=None, prec=None):
         for r in rows:
             if (r.section == section and r.case == case and r.input == size and (batch is None or r.batch == batch)
@@ -424,33 +501,68 @@ def check_targets(rows: list[Row]) -> list[dict]:
                 return r
         return None
 
+    def target(name, measured, ok, unit, peer="", note=""):
+        return {"target": name, "measured": measured, "met": None if measured is None else ok(measured),
+                "unit": unit, "peer": peer, "note": note}
+
+    def peer_ms(prec, size):
+        r = get("inference", f"peer {prec}", peer_input(size))
+        return f"peer {prec} at {r.input}: {r.median_ms:.1f} ms" if r else ""
+
     out = []
+    t = ISSUE16
+    tr = get("training", "ours step", 256, 4, "bf16")
+    out.append(target(f"training step 256, batch 4, bf16, 256 features >= {t['train']:g} samples/s",
+                      tr.value if tr else None, lambda v: v >= t["train"], "samples/s",
+                      note="" if tr else "no bf16 training row"))
+    step = get("training", f"recipe step ({RECIPE['features']} features)", RECIPE["input"], RECIPE["batch"])
+    ev = get("training", f"recipe eval batch ({RECIPE['features']} features)", RECIPE["input"], RECIPE["batch"])
+    load = get("data", "loader workers=0", RECIPE["input"], RECIPE["batch"])
+    epoch = None
+    if step and ev:
+        epoch = RECIPE["train"] / step.value + RECIPE["val"] / ev.value + (
+            (RECIPE["train"] + RECIPE["val"]) / load.value if load else 0.0)
+    out.append(target(f"epoch of the shipped recipe (312 + 88 samples, 256 px, 128 features, batch 4) <= "
+                      f"{t['epoch']:g} s (estimate: steps + validation + loader, serial)", epoch,
+                      lambda v: v <= t["epoch"], "s", note="" if load else "loader not measured: left out"))
     fast = cpu_has_fast_bf16()
-    for label, case in (("eager", "ours bf16 folded" if fast else "ours fp32"),
-                        ("--compile", f"ours {resolve_precision('auto', torch.device('cpu'))} compiled")):
-        auto = get("inference", case, 495)
-        if auto:
-            out.append({"target": f"inference 495, --precision auto ({label}) <= 100 ms", "measured": auto.median_ms,
-                        "met": auto.median_ms <= 100})
-    for mode in ("fp32", "bf16", "fast", "compiled"):
+    eager = get("inference", "ours bf16 fused", 495) or get("inference", "ours bf16 folded" if fast else "ours fp32",
+                                                            495)
+    out.append(target(f"inference 495, eager, --precision auto, folded <= {t['eager']:g} ms",
+                      eager.median_ms if eager else None, lambda v: v <= t["eager"], "ms",
+                      peer_ms("bf16", 495), eager.case if eager else "no 495 inference rows"))
+    auto = resolve_precision("auto", torch.device("cpu"))
+    comp = get("inference", f"ours {auto} compiled", 495)
+    out.append(target(f"inference 495, --compile <= {t['compiled']:g} ms", comp.median_ms if comp else None,
+                      lambda v: v <= t["compiled"], "ms", peer_ms(f"{auto} compiled", 495),
+                      "" if comp else "compiled rows not run (--quick: add --compile)"))
+    for mode, what in (("bf16", "autocast both"), ("fused", "ours fused, the peer autocast")):
         # the peer needs a multiple of 64: 512 (full run) and 256 are the same input for both
         r = get("inference", f"ours/peer {mode}", 512) or get("inference", f"ours/peer {mode}", 256)
-        if r:
-            out.append({"target": f"ours/peer {mode} at {r.input} <= 1.0", "measured": r.value,
-                        "met": r.value <= 1.0})
-    tr = get("training", "ours step", 256, 4, "bf16")
-    if tr:
-        out.append({"target": "training 256, batch 4, bf16 >= 10 samples/s", "measured": tr.value,
-                    "met": tr.value >= 10})
-        inf = get("inference", "ours bf16", 256)
-        epoch = 312 / tr.value + (88 * inf.median_ms / 1e3 if inf else 0.0)
-        out.append({"target": "epoch of 312 train + 88 val samples at 256 < 60 s (estimate)", "measured": epoch,
-                    "met": epoch < 60})
-    mem = [r for r in rows if r.section == "memory" and r.value is not None]
-    for r in mem:
-        out.append({"target": f"training peak memory 495 batch 4 {r.precision} < 4096 MB", "measured": r.value,
-                    "met": r.value < 4096})
+        ours = r and get("inference", "ours bf16 fused" if mode == "fused" else "ours bf16", r.input)
+        # the peer's time in the same group of rows as the ratio (at 512 the 495 group also has a peer row)
+        peer = f"ours {ours.median_ms:.1f} ms, peer {ours.median_ms / r.value:.1f} ms" if ours else ""
+        out.append(target(f"ours/peer eager bf16 ({what}) at {r.input if r else 512} <= {t['ratio']:g}",
+                          r.value if r else None, lambda v: v <= t["ratio"], "ratio", peer,
+                          "" if r else "no peer (pip install pytorch-stacked-hourglass)" if any(
+                              x.section == "inference" for x in rows) else "inference rows not run"))
+    pk = get("peaks", "peaks, max-pool NMS (batched)", 495)
+    ref = get("peaks", "peaks, numpy reference", 495)
+    out.append(target(f"peak finding at 495, batched, per image <= {t['peaks']:g} ms", pk.median_ms if pk else None,
+                      lambda v: v <= t["peaks"], "ms", "", f"numpy reference {ref.median_ms:.1f} ms" if ref else ""))
+    for r in (r for r in rows if r.section == "memory" and r.value is not None):
+        out.append(target(f"training peak memory 495 batch 4 {r.precision} < 4096 MB", r.value,
+                          lambda v: v < 4096, "MB"))
     return out
+
+
+def format_target(t: dict) -> str:
+    word = {True: "MET    ", False: "MISSED ", None: "NOT RUN"}[t["met"]]
+    line = f"- {word} {t['target']}"
+    if t["measured"] is not None:
+        line += f": measured {t['measured']:.2f} {t['unit']}"
+    extra = "; ".join(x for x in (t.get("peer"), t.get("note")) if x)
+    return line + (f" ({extra})" if extra else "")
 
 
 def format_table(rows: list[Row], meta: dict, targets: list[dict]) -> str:
@@ -471,7 +583,7 @@ def format_table(rows: list[Row], meta: dict, targets: list[dict]) -> str:
     if targets:
         lines.append("")
         for t in targets:
-            lines.append(f"- {'MET ' if t['met'] else 'MISS'} {t['target']}: measured {t['measured']:.2f}")
+            lines.append(format_target(t))
     return "\n".join(lines)
 
 
@@ -486,6 +598,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no_onnx", action="store_true", help="skip ONNX Runtime")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                    help="add torch.compile rows, ours and the peer (default: on, off with --quick)")
+    p.add_argument("--only", default="", help="comma-separated sections to run (peak, inference, training, recipe, "
+                                               "data, memory, peaks; default all): a partial table")
+    p.add_argument("--sizes", dest="only_sizes", default="",
+                   help="comma-separated inference inputs instead of the run's (e.g. 495)")
     p.add_argument("--_memprobe", default="", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     a.warmup = 2
@@ -497,7 +613,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     else:
         a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 512, 256], [495, 256], 20, 10
         a.mem_precisions, a.mem_steps, a.loader_samples = ["fp32", "bf16"], 3, 44
+    if a.only_sizes:
+        a.sizes = [int(v) for v in a.only_sizes.split(",")]
+    a.sections = set(a.only.split(",")) if a.only else set(SECTIONS)
+    unknown = a.sections - set(SECTIONS)
+    if unknown:
+        p.error(f"--only: unknown sections {sorted(unknown)}; choose from {', '.join(SECTIONS)}")
     return a
+
+
+SECTIONS = ("peak", "inference", "training", "recipe", "data", "memory", "peaks")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -518,20 +643,30 @@ def main(argv: list[str] | None = None) -> int:
             "threads": torch.get_num_threads(), "device": args.device if args.device == "cpu"
             else torch.cuda.get_device_name(), "mkldnn": torch.backends.mkldnn.is_available(),
             "fast_bf16": cpu_has_fast_bf16(), "load_before": " ".join(f"{x:.2f}" for x in os.getloadavg()),
-            "quick": args.quick, "cpu_peak_gflops": cpu_peak_gflops(torch.get_num_threads())}
+            "quick": args.quick, "sections": sorted(args.sections),
+            "cpu_peak_gflops": cpu_peak_gflops(torch.get_num_threads())}
     rows: list[Row] = []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
-        bench_inference(args, device, rows, tmp)
-        _progress(rows)
-        rates = bench_training(args, device, rows)
+        want = args.sections.__contains__
+        if device.type == "cpu" and want("peak"):
+            bench_conv_peak(args, rows)
+        if want("inference"):
+            bench_inference(args, device, rows, tmp)
+            _progress(rows)
+        rates = bench_training(args, device, rows) if want("training") else {}
+        if want("recipe"):
+            bench_recipe(args, device, rows)
         _progress(rows)
         if device.type == "cpu":
-            bench_loader(args, rows, rates, tmp)
-            _progress(rows)
-            bench_memory(args, rows)
-            _progress(rows)
-        bench_peaks(args, rows)
+            if want("data"):
+                bench_loader(args, rows, rates, tmp)
+                _progress(rows)
+            if want("memory"):
+                bench_memory(args, rows)
+                _progress(rows)
+        if want("peaks"):
+            bench_peaks(args, rows)
     meta["load_after"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     meta["seconds"] = round(time.time() - t0, 1)
     targets = check_targets(rows) if device.type == "cpu" else []
