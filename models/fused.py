@@ -47,23 +47,33 @@ class _Conv:
         self.b_low = None if bias is None else bias.detach().to(dtype)
         self.args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
         self.unary = "relu" if relu else "none"
+        self.packed: dict[tuple, torch.Tensor] = {}
 
     @classmethod
     def of(cls, conv: nn.Conv2d, dtype: torch.dtype, relu: bool = False) -> _Conv:
         return cls(conv.weight, conv.bias, conv, dtype, relu)
 
+    def weight(self, x: torch.Tensor) -> torch.Tensor:
+        """The weights in oneDNN's own layout for this input shape, reordered once (not at every call)."""
+        w = self.packed.get(tuple(x.shape))
+        if w is None:
+            pad, stride, dil, groups = self.args
+            w = torch.ops.mkldnn._reorder_convolution_weight(self.w, pad, stride, dil, groups, list(x.shape))
+            self.packed[tuple(x.shape)] = w
+        return w
+
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.ops.mkldnn._convolution_pointwise(x, self.w, self.b, *self.args, self.unary, [], "")
+        return torch.ops.mkldnn._convolution_pointwise(x, self.weight(x), self.b, *self.args, self.unary, [], "")
 
     def add_into(self, other: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """``other += conv(x)`` in one pass (oneDNN's sum post-op); returns ``other``."""
-        return torch.ops.mkldnn._convolution_pointwise_.binary(other, x, self.w, self.b_low, *self.args, "add", None,
-                                                                None, [], None)
+        return torch.ops.mkldnn._convolution_pointwise_.binary(other, x, self.weight(x), self.b_low, *self.args,
+                                                                "add", None, None, [], None)
 
     def add(self, x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
         """``conv(x) + other`` as a new tensor, in one pass."""
-        return torch.ops.mkldnn._convolution_pointwise.binary(x, other, self.w, self.b_low, *self.args, "add", None,
-                                                               None, [], None)
+        return torch.ops.mkldnn._convolution_pointwise.binary(x, other, self.weight(x), self.b_low, *self.args,
+                                                               "add", None, None, [], None)
 
 
 class _Block:
@@ -90,9 +100,11 @@ class _Block:
         self.conv3 = _Conv.of(r.conv3, dtype)
         self.skip = None if isinstance(r.skip, nn.Identity) else _Conv.of(r.skip, dtype)
 
-    def __call__(self, z: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
+    def __call__(self, z: torch.Tensor, base: torch.Tensor | None = None, own: bool = True) -> torch.Tensor:
         """The block's output; ``base`` (identity skip only): a tensor holding ``z`` plus something, which
-        becomes the output (``base + conv3(...)``), written in place."""
+        becomes the output (``base + conv3(...)``), written in place. ``own``: nothing reads ``z`` after
+        this block, so an identity skip adds into it in place (oneDNN's sum post-op, cheaper than its
+        out-of-place addition)."""
         if self.bn is None:
             u = torch.maximum(z, self.floor)
         else:
@@ -103,16 +115,17 @@ class _Block:
             return self.conv3.add_into(self.skip(z), y)
         if base is not None:
             return self.conv3.add_into(base, y)
-        return self.conv3.add(y, z)
+        return self.conv3.add_into(z, y) if own else self.conv3.add(y, z)
 
 
 def _seq(blocks: nn.Sequential, dtype: torch.dtype) -> list[_Block]:
     return [_Block(r, dtype) for r in blocks]
 
 
-def _run(blocks: list[_Block], x: torch.Tensor) -> torch.Tensor:
-    for b in blocks:
-        x = b(x)
+def _run(blocks: list[_Block], x: torch.Tensor, own: bool = True) -> torch.Tensor:
+    """The blocks in turn; ``own``: ``x`` is read by nothing else (the first block may overwrite it)."""
+    for i, b in enumerate(blocks):
+        x = b(x, own=own or i > 0)
     return x
 
 
@@ -139,7 +152,7 @@ class _Hourglass:
         low = _run(self.down, F.max_pool2d(x, 2, 2))
         low = self.inner(low) if isinstance(self.inner, _Hourglass) else _run(self.inner, low)
         low = _run(self.after, low)
-        z = _run(self.up[:-1], x)
+        z = _run(self.up[:-1], x, own=False)  # x may be a stack's input, which its remap reads later
         return self.up[-1](z, base=_upsample_add(z, low))
 
 
