@@ -12,8 +12,10 @@ network with fewer memory passes, all in bf16 channels_last (no layout flips) ex
   one ``maximum`` pass is left (a block with a scale <= 0 keeps BatchNorm + ReLU);
 - the hourglass's nearest upsampling by exactly 2 is added to the skip as a broadcast view, in the
   same pass that makes the tensor the skip branch's last convolution then adds into;
+- an identity skip adds into the block's input in place where nothing else reads that tensor;
+- the weights are reordered into oneDNN's layout once per input shape, not at every call;
 - the heatmap heads run in fp32 (a bf16 heatmap has 8 mantissa bits, enough to reorder near-equal
-  peaks), as ``fast_inference_model`` runs them.
+  peaks), as ``fast_inference_model`` runs them, as one matrix product on the channels_last features.
 
 ``FusedHourglass(model)(x)`` takes a float32 (B, C, H, W) input and returns the list that
 ``model(x, last_only=True)`` returns (``last_only=False``: every stack's heatmap).
