@@ -129,7 +129,10 @@ def test_shipped_model_fast_path_over_the_validation_split() -> None:
                     np.testing.assert_array_equal(got_val, ref_val)
     assert len(scores["fp32"]) == 88
     assert summarize(scores["fast"]) == summarize(scores["fp32"])
-    assert f1_at(peaks["fast"], corners) == f1_at(peaks["fp32"], corners)
+    # the same F1 and counts; the sweep's chosen threshold may differ where neighbouring thresholds tie
+    f_fast, f_ref = f1_at(peaks["fast"], corners), f1_at(peaks["fp32"], corners)
+    assert {k: v for k, v in f_fast.items() if k != "threshold"} == {k: v for k, v in f_ref.items() if k != "threshold"}
+    assert abs(f_fast["threshold"] - f_ref["threshold"]) <= 0.011
     assert worst <= 0.03, worst
     px = 495 / cfg.input_size  # crop pixels per input pixel
     for (a, va), (b, _) in zip(peaks["fp32"], peaks["fast"]):
