@@ -1,4 +1,9 @@
-"""Assemble README.md from the section files in docs/ (run from anywhere: python docs/build_readme.py)."""
+"""Assemble README.md from the section files in docs/ (run from anywhere: python docs/build_readme.py).
+
+The README holds what a newcomer reads first (quick start, the method, training and evaluation with the flag
+table, headline results, using one's own camera, limitations, layout); every longer topic is a page of its own
+in docs/, linked from the README's Documentation list.
+"""
 
 import re
 import subprocess
@@ -7,7 +12,19 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-PARTS = ("synthetic.md", "results.md", "capture.md", "public-data.md", "realtime.md", "speed.md", "reliability.md")
+# the pages, in reading order, with the line the README shows for each
+PAGES = (
+    ("synthetic.md", "Synthetic data: the calibrated and the wide generator profiles, statistics, the "
+                     "generalisation benchmark"),
+    ("results.md", "Results: the report's experiments rerun, the shipped model, the report's comparisons"),
+    ("capture.md", "Creating a dataset from your own captures: record, ingest bags, annotate tapes, train"),
+    ("public-data.md", "Training on real public data: ViCoS towels, COCO keypoints, comparing with published numbers"),
+    ("realtime.md", "Real time and on a robot (ROS): sources, outputs, latency, the ROS node"),
+    ("speed.md", "Speed: the benchmark, fast paths, several processes, targets"),
+    ("reliability.md", "Reliability: atomic writes, resume, bad input"),
+    ("architecture.md", "Architecture: the data flow, one paragraph per folder, where to add a sensor, a channel "
+                        "mode or a dataset format"),
+)
 
 head = (DOCS / "readme_head.md").read_text()
 flags = subprocess.run([sys.executable, "-m", "utils.config"], cwd=ROOT, capture_output=True, text=True,
@@ -17,23 +34,19 @@ for key in ("QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE"):
     p = DOCS / f"{key}.txt"
     if p.exists():
         head = head.replace(key, p.read_text().rstrip("\n"))
-# tables written by the tools themselves, so that the README cannot drift from them
-TABLES = {"RESULTS_TABLE": ROOT / "results" / "results.md", "BENCHMARK_TABLE": ROOT / "results" / "benchmark.md"}
 
-
-def section(name: str) -> str:
-    text = (DOCS / name).read_text()
-    for key, path in TABLES.items():
-        if key in text:
-            text = text.replace(key, path.read_text().strip())
-    return text.strip() + "\n"
-
-
-parts = [head] + [section(n) for n in PARTS if (DOCS / n).exists()]
+parts = [head]
+for extra in ("readme_results.md", "readme_camera.md"):
+    if (DOCS / extra).exists():
+        parts.append((DOCS / extra).read_text().strip() + "\n")
+missing = [name for name, _ in PAGES if not (DOCS / name).exists()]
+if missing:
+    sys.exit(f"README.md not written: docs pages missing: {', '.join(missing)}")
+parts.append("## Documentation\n\n" + "\n".join(f"- [{line.split(':')[0]}](docs/{name}){line[len(line.split(':')[0]):]}"
+                                                 for name, line in PAGES) + "\n")
 parts.append((DOCS / "readme_tail.md").read_text())
-# every placeholder the docs use, filled above or by hand (an unfilled one stops the build)
-PLACEHOLDERS = ("FLAGS_TABLE", "QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE", *TABLES, "REPORT_SIZE_LATENCY",
-                "COMPARISON_NOTES")
+# every placeholder the docs use, filled above (an unfilled one stops the build)
+PLACEHOLDERS = ("FLAGS_TABLE", "QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE")
 left = [k for k in PLACEHOLDERS if re.search(rf"\b{k}\b", "\n".join(parts))]
 if left:
     sys.exit(f"README.md not written: placeholders left unfilled: {', '.join(left)}")
