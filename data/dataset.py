@@ -43,9 +43,27 @@ def list_samples(split_dir: str | os.PathLike) -> list[SampleFiles]:
         depth = next((d / n.format(stem) for n in DEPTH_NAMES if (d / n.format(stem)).is_file()), None)
         rgb = next((d / n.format(stem) for n in RGB_NAMES if (d / n.format(stem)).is_file()), None)
         out.append(SampleFiles(stem, csv, depth, rgb))
+    unlabelled = _unlabelled_samples(d, {s.name for s in out})
     if not out:
-        raise DatasetError(f"{d}: no samples (imageN.csv with imageN.tif / imageN.png) found")
+        extra = f" ({len(unlabelled)} with images but no CSV)" if unlabelled else ""
+        raise DatasetError(f"{d}: no samples (imageN.csv with imageN.tif / imageN.png) found{extra}")
+    if unlabelled:
+        print(f"warning: {d}: {len(unlabelled)} image(s) have no label CSV beside them and are not used: "
+              f"{', '.join(unlabelled[:3])}{', ...' if len(unlabelled) > 3 else ''}", file=sys.stderr)
     return out
+
+
+def _unlabelled_samples(d: Path, labelled: set[str]) -> list[str]:
+    """Stems of the depth or RGB files (any name form above) that have no CSV, in natural order."""
+    forms = [n.format("") for n in (*DEPTH_NAMES, *RGB_NAMES)]  # ".tif", "_depth.png", ...
+    stems = set()
+    for p in d.iterdir():
+        if p.name.startswith(".") or not p.is_file():
+            continue  # hidden and temporary files
+        cands = [p.name[:-len(f)] for f in forms if p.name.endswith(f) and len(p.name) > len(f)]
+        if cands and not any(c in labelled for c in cands):
+            stems.add(min(cands, key=len))
+    return sorted(stems, key=natural_key)
 
 
 DEPTH_NORMS = ("max", "height")

@@ -75,7 +75,15 @@ def natural_key(text: str) -> list:
 
 
 # --- CSV labels ---------------------------------------------------------------
-_INVISIBLE = {("0", "0"), ("-1", "-1"), ("-", "-")}
+# An invisible corner: "-,-", or the coordinates 0,0 or -1,-1 compared as numbers (so 0.0,0.0, 00,00 and
+# -1.0,-1 are invisible too).
+_INVISIBLE_POINTS = ((0.0, 0.0), (-1.0, -1.0))
+
+
+def _is_invisible(r: str, c: str) -> bool:
+    if (r, c) == ("-", "-"):
+        return True
+    return _is_number(r) and _is_number(c) and (float(r), float(c)) in _INVISIBLE_POINTS
 
 
 def corner_names(extra: int = 0) -> list[str]:
@@ -118,7 +126,7 @@ def parse_corners_csv(text: str, path: str | os.PathLike = "<csv>",
                                f"{', '.join(COLORS)} or cornerK (K >= 5)")
         if name in rows:
             raise DatasetError(f"{where}: corner {name!r} appears twice")
-        if (r, c) in _INVISIBLE:
+        if _is_invisible(r, c):
             rows[name] = (math.nan, math.nan)
             continue
         if not (_is_number(r) and _is_number(c)):
@@ -214,6 +222,8 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = Tru
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
+            if KILL_AT_WRITE_ENV in os.environ:
+                _test_kill_point(f, data)
             f.write(data)
             f.flush()
             if durable:
@@ -225,6 +235,24 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = Tru
         if isinstance(e, OSError):
             raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}") from e
         raise
+
+
+# Test hook (tests/test_kill_resume.py): with CORNERS_TEST_KILL_AT_WRITE=N the process SIGKILLs itself
+# in the middle of its Nth atomic_write_bytes, after half of the data reached the file.
+KILL_AT_WRITE_ENV = "CORNERS_TEST_KILL_AT_WRITE"
+_writes_seen = 0
+
+
+def _test_kill_point(f, data: bytes) -> None:
+    global _writes_seen
+    _writes_seen += 1
+    if _writes_seen == int(os.environ[KILL_AT_WRITE_ENV]):
+        f.write(data[:len(data) // 2])
+        f.flush()
+        os.fsync(f.fileno())
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _check_pixels(path, shape) -> None:
@@ -273,7 +301,46 @@ def _read_tiff(path: Path) -> np.ndarray:
         if ends and max(ends) > path.stat().st_size:
             raise DatasetError(f"{path}: TIFF is truncated (image data ends at byte {max(ends)}, "
                                f"file has {path.stat().st_size})")
-        return page.asarray()
+        if int(page.compression) in tifffile.TIFF.DECOMPRESSORS and (
+                int(page.predictor) == 1 or int(page.predictor) in tifffile.TIFF.UNPREDICTORS):
+            return page.asarray()
+        # tifffile decodes LZW (OpenCV's default), PackBits and the floating-point predictor only with the
+        # optional imagecodecs package (80 MB); OpenCV's libtiff decodes these standard forms as fast.
+        return _read_tiff_libtiff(path, page)
+
+
+# TIFF compressions libtiff (in OpenCV) decodes: none, LZW, Adobe deflate, deflate, PackBits; the
+# predictors (2 horizontal, 3 floating point) only with LZW and deflate, as the TIFF specification has them.
+_LIBTIFF_COMPRESSIONS = {1: (1,), 5: (1, 2, 3), 8: (1, 2, 3), 32946: (1, 2, 3), 32773: (1,)}
+
+
+def _read_tiff_libtiff(path: Path, page) -> np.ndarray:
+    """Decode the first page with OpenCV's libtiff; the result must have the shape and dtype of the header."""
+    import cv2
+
+    comp, pred = int(page.compression), int(page.predictor)
+    if pred not in _LIBTIFF_COMPRESSIONS.get(comp, ()):
+        raise DatasetError(f"{path}: TIFF compression {_tag_name(page.compression)} with predictor "
+                           f"{_tag_name(page.predictor)} needs the optional 'imagecodecs' package "
+                           f"(pip install imagecodecs)")
+    log_level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # libtiff's warnings would garble the line
+    try:
+        arr = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.utils.logging.setLogLevel(log_level)
+    want = np.dtype(page.dtype).newbyteorder("=")
+    if arr is not None and arr.ndim == 3 and arr.shape[2] in (3, 4):
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
+    if arr is None or arr.shape != tuple(page.shape) or arr.dtype != want:
+        got = "nothing" if arr is None else f"{arr.dtype} {arr.shape}"
+        raise DatasetError(f"{path}: cannot decode {_tag_name(page.compression)} TIFF of {want} {tuple(page.shape)} "
+                           f"(OpenCV gave {got}); installing the 'imagecodecs' package may help")
+    return arr
+
+
+def _tag_name(value) -> str:
+    return getattr(value, "name", str(value))
 
 
 def read_raw_array(path: str | os.PathLike) -> np.ndarray:
@@ -421,3 +488,81 @@ def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray, *, compress_level: i
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG", compress_level=compress_level)
     atomic_write_bytes(path, buf.getvalue())
+
+
+# --- dataset fingerprint --------------------------------------------------------
+FINGERPRINT_SPLITS = ("train_dataset", "val_dataset")
+
+
+def fingerprint_manifest(root: str | os.PathLike) -> str:
+    """What :func:`dataset_fingerprint` hashes: one ``sha256sum`` line per sample file, in a fixed order.
+
+    The order: split (train_dataset, then val_dataset; a missing or empty split folder is skipped), then the
+    samples as the loader lists them (label CSVs in natural order of their stem: image2 before image10),
+    then each sample's depth file (imageN.tif), RGB file (imageN.png) and labels (imageN.csv). A line is
+    ``<SHA-256 of the file in hex>  <split>/<file name>``, exactly as ``sha256sum`` prints it.
+    """
+    import hashlib
+
+    from data.dataset import list_samples  # which files make a sample is the loader's rule
+
+    root = Path(root)
+    splits = [s for s in FINGERPRINT_SPLITS if (root / s).is_dir()]
+    if not splits:
+        raise DatasetError(f"{root}: no {' or '.join(FINGERPRINT_SPLITS)} folder to fingerprint")
+    lines = []
+    for split in splits:
+        if not any((root / split).glob("*.csv")):
+            continue  # an empty split has no sample files (list_samples would refuse it)
+        for sample in list_samples(root / split):
+            for f in (sample.depth, sample.rgb, sample.csv):
+                if f is None:
+                    continue
+                h = hashlib.sha256()
+                try:
+                    with open(f, "rb") as fh:
+                        for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                            h.update(block)
+                except OSError as e:
+                    raise DatasetError(f"{f}: cannot read ({e.strerror or e})") from e
+                lines.append(f"{h.hexdigest()}  {split}/{f.name}\n")
+    return "".join(lines)
+
+
+def dataset_fingerprint(root: str | os.PathLike) -> str:
+    """SHA-256 (hex) of :func:`fingerprint_manifest`: changes when any byte of any sample file changes.
+
+    The same as ``cd ROOT && sha256sum FILE... | sha256sum`` over the files in the manifest's order.
+    """
+    import hashlib
+
+    return hashlib.sha256(fingerprint_manifest(root).encode()).hexdigest()
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import hashlib
+    import sys
+
+    # `python -m data.format` runs this file as __main__; data.dataset raises data.format's DatasetError
+    from data import format as fmt
+
+    ap = argparse.ArgumentParser(prog="python -m data.format", description="Dataset files: fingerprint.")
+    ap.add_argument("--fingerprint", metavar="DIR", required=True,
+                    help="print the SHA-256 fingerprint of the dataset in DIR (train_dataset/, val_dataset/)")
+    ap.add_argument("--manifest", action="store_true",
+                    help="first print the sha256sum lines of the files it is computed from")
+    args = ap.parse_args(argv)
+    try:
+        manifest = fmt.fingerprint_manifest(args.fingerprint)
+    except fmt.DatasetError as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    if args.manifest:
+        print(manifest, end="")
+    print(hashlib.sha256(manifest.encode()).hexdigest())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -37,12 +37,22 @@ has_dataset() {
   [[ -e "$1/meta.json" ]]
 }
 
+# SHA-256 over the sample files in a fixed order (data/format.py, fingerprint_manifest): equal fingerprints
+# mean byte-identical datasets
+print_fingerprint() {
+  local fp
+  fp="$(PYTHONPATH="$root${PYTHONPATH:+:$PYTHONPATH}" python -m data.format --fingerprint "$out")"
+  echo "dataset fingerprint of $out (SHA-256 of its sample files): $fp"
+}
+
 if [[ -z "$url" ]]; then
   [[ -n "$sha" ]] && { echo "error: --sha256 goes with --url" >&2; exit 2; }
   args=(--out "$out" --num 400 --seed 0 --workers "$workers")
   [[ $force -eq 1 ]] && args+=(--force)
   cd "$root"
-  exec python -m data.synthetic "${args[@]}" "${extra[@]+"${extra[@]}"}"
+  python -m data.synthetic "${args[@]}" "${extra[@]+"${extra[@]}"}"
+  print_fingerprint
+  exit 0
 fi
 
 # --- download mode ---------------------------------------------------------------
@@ -82,3 +92,4 @@ for d in train_dataset val_dataset; do
 done
 [[ -f "$src/meta.json" ]] && mv "$src/meta.json" "$out/meta.json"
 echo "unpacked into $out: $(ls "$out/train_dataset" | grep -c '\.csv$') train / $(ls "$out/val_dataset" | grep -c '\.csv$') val samples"
+print_fingerprint

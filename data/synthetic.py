@@ -314,10 +314,13 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
     elapsed = time.perf_counter() - t0
     os.sync()  # the samples were written without a per-file fsync (os.sync cannot report errors; rename did)
     samples = [json.loads((state / "samples" / f"image{i}.json").read_text()) for i in range(params.num)]
+    from data.format import dataset_fingerprint
+
+    fingerprint = dataset_fingerprint(out)  # SHA-256 over the sample files, in the order data/format.py defines
     meta = {"generator": "data.synthetic", "version": GENERATOR_VERSION, "seed": params.seed,
             "params": pdict, "sensor": SensorParams().to_dict(), "frame_shape": list(FRAME_SHAPE),
             "crop": str(DEFAULT_CROP), "colors": list(COLORS), "split": {"train": train, "val": val},
-            "samples": samples}
+            "samples": samples, "fingerprint": fingerprint}
     tmp = out / ".meta.json.tmp"
     tmp.write_text(json.dumps(meta, sort_keys=True, indent=1) + "\n")
     os.replace(tmp, out / "meta.json")
@@ -326,6 +329,7 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
     if progress:
         print(f"wrote {len(train)} train + {len(val)} val samples to {out} "
               f"({len(todo)} generated in {elapsed:.1f} s, {rate:.2f} samples/s)")
+        print(f"dataset fingerprint (SHA-256): {fingerprint}")
     return meta
 
 

@@ -28,11 +28,25 @@ def test_csv_any_order_fixed_output_order():
     np.testing.assert_array_equal(pts, [[1, 2], [3, 4], [5, 6], [10, 20]])
 
 
-@pytest.mark.parametrize("invisible", ["0,0", "-1,-1", "-,-"])
+@pytest.mark.parametrize("invisible", ["0,0", "-1,-1", "-,-", "0.0,0.0", "00,00", "-1.0,-1", "0,0.000", "-0,0",
+                                       "-1,-1.00", "0e0,0", " 0.0 , 0 "])
 def test_csv_all_invisible_spellings(invisible):
+    """0,0 and -1,-1 are compared as numbers: every spelling of them means invisible."""
     _, pts = parse_corners_csv(f"red,{invisible}\ngreen,3,4\nyellow,5.5,6.25\nblue,{invisible}\n")
     assert np.isnan(pts[0]).all() and np.isnan(pts[3]).all()
     np.testing.assert_array_equal(pts[1:3], [[3, 4], [5.5, 6.25]])
+
+
+@pytest.mark.parametrize("point,want", [("0.01,0", [0.01, 0]), ("0,0.5", [0, 0.5]), ("0,1", [0, 1])])
+def test_csv_points_near_the_origin_stay_visible(point, want):
+    _, pts = parse_corners_csv(f"red,{point}\ngreen,3,4\nyellow,5,6\nblue,7,8\n")
+    np.testing.assert_array_equal(pts[0], want)
+
+
+@pytest.mark.parametrize("point", ["-1,0", "0,-1", "-1.0,-2"])
+def test_csv_half_invisible_is_outside_the_image(point, tmp_path):
+    with pytest.raises(DatasetError, match=r":1: point .* lies outside"):
+        parse_corners_csv(f"red,{point}\ngreen,3,4\nyellow,5,6\nblue,7,8\n", tmp_path / "x.csv")
 
 
 def test_csv_bom_crlf_and_blank_lines_parse():

@@ -25,25 +25,6 @@ def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     torch.save({"format_version": FORMAT_VERSION, **payload}, buf)
-    if os.environ.get("CORNERS_SLOW_CKPT_WRITE"):  # test hook: widen the window of a write
-        import time
-
-        data = buf.getvalue()
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        try:
-            with open(tmp, "wb") as f:
-                half = len(data) // 2
-                f.write(data[:half])
-                f.flush()
-                time.sleep(float(os.environ["CORNERS_SLOW_CKPT_WRITE"]))
-                f.write(data[half:])
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return
     atomic_write_bytes(path, buf.getvalue())
 
 
