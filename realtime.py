@@ -29,6 +29,7 @@ from utils.inference import (
     detection_record,
     parse_intrinsics,
 )
+from utils.optional import MissingPackageError
 
 EXIT_BAD_INPUT = 2
 RED, GREEN = (255, 0, 0), (0, 255, 0)
@@ -251,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return run(args)
-    except (DatasetError, CheckpointError, ValueError, OSError) as e:
+    except (DatasetError, CheckpointError, ValueError, OSError, MissingPackageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except RuntimeError as e:  # pick_device / resolve_precision word their user errors with the flag

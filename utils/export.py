@@ -33,9 +33,12 @@ class LastHeatmap(torch.nn.Module):
 
 def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: bool = True) -> float | None:
     """Write ``out``; with ``verify``, return the max abs heatmap difference to torch on a test input."""
-    import onnx
-
     from data.format import atomic_write_bytes
+    from utils.optional import require
+
+    onnx = require("onnx", "ONNX export (python -m utils.export)")
+    if verify:  # before the export's work, not after it
+        require("onnxruntime", "the check of the export against torch (python -m utils.export; --no_verify skips it)")
     from utils.inference import load_checkpoint_model
 
     model, spec = load_checkpoint_model(ckpt)
@@ -76,6 +79,7 @@ def max_abs_difference(net: torch.nn.Module, onnx_path: str | Path, x: torch.Ten
 def main(argv: list[str] | None = None) -> int:
     from data.format import DatasetError
     from utils.checkpoint import CheckpointError
+    from utils.optional import MissingPackageError
 
     ap = argparse.ArgumentParser(prog="python -m utils.export", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", required=True, help="checkpoint written by training (model.pth)")
@@ -85,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         diff = export_onnx(args.ckpt, args.out, args.opset, verify=not args.no_verify)
-    except (CheckpointError, DatasetError, OSError) as e:
+    except (CheckpointError, DatasetError, OSError, MissingPackageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     msg = f"wrote {args.out} (opset {args.opset}, dynamic batch)"

@@ -202,7 +202,9 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
 
 def onnx_network(path: str | Path, spec: InputSpec, threads: int = 0) -> Network:
     """Callable running an exported model with onnxruntime; its input must fit ``spec``."""
-    import onnxruntime as ort
+    from utils.optional import require
+
+    ort = require("onnxruntime", "--backend onnx")
 
     path = Path(path)
     if not path.is_file():
