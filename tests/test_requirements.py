@@ -40,13 +40,18 @@ def _requirements(name: str) -> dict[str, Requirement]:
 
 
 def _imports(path: Path) -> set[str]:
-    """Top-level modules imported anywhere in the file (lazy imports inside functions included)."""
+    """Top-level modules imported anywhere in the file (lazy imports inside functions and require() too)."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             found.update(a.name.split(".")[0] for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             found.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) and isinstance(
+                node.args[0].value, str):  # utils.optional.require("onnx", ...), importlib.import_module("x")
+            func = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+            if func in ("require", "import_module"):
+                found.add(node.args[0].value.split(".")[0])
     return found - set(sys.stdlib_module_names) - LOCAL
 
 
