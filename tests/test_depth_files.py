@@ -190,3 +190,22 @@ def test_undecodable_tiff_is_one_line_naming_the_file(tmp_path, monkeypatch):
     with tifffile.TiffFile(path) as t, pytest.raises(DatasetError) as e:
         _read_tiff_libtiff(path, t.pages[0])
     assert str(path) in str(e.value) and "\n" not in str(e.value) and "LZW" in str(e.value)
+
+
+@pytest.mark.parametrize("fake", [lambda buf, flags: np.zeros(FRAME_SHAPE, np.uint8),
+                                  lambda buf, flags: np.zeros((10, 10), np.uint16)])
+def test_fallback_refuses_a_decode_of_the_wrong_dtype_or_shape(tmp_path, monkeypatch, fake):
+    path = tmp_path / "x.tif"
+    path.write_bytes(_cv2(".tif", _frames()["uint16"], 5))
+    monkeypatch.setattr(cv2, "imdecode", fake)
+    with tifffile.TiffFile(path) as t, pytest.raises(DatasetError, match="cannot decode LZW TIFF of uint16"):
+        _read_tiff_libtiff(path, t.pages[0])
+
+
+def test_fallback_gives_rgb_tiffs_in_rgb_order(tmp_path):
+    rgb = np.random.default_rng(0).integers(0, 256, (*FRAME_SHAPE, 3), dtype=np.uint8)
+    path = tmp_path / "rgb.tif"
+    path.write_bytes(_cv2(".tif", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), 5))  # OpenCV writes BGR as RGB TIFF
+    with tifffile.TiffFile(path) as t:
+        np.testing.assert_array_equal(_read_tiff_libtiff(path, t.pages[0]), rgb)
+    np.testing.assert_array_equal(read_raw_array(path), rgb)
