@@ -249,7 +249,6 @@ def _test_kill_point(f, data: bytes) -> None:
     if _writes_seen == int(os.environ[KILL_AT_WRITE_ENV]):
         f.write(data[:len(data) // 2])
         f.flush()
-        os.fsync(f.fileno())
         import signal
 
         os.kill(os.getpid(), signal.SIGKILL)
@@ -323,13 +322,17 @@ def _read_tiff_libtiff(path: Path, page) -> np.ndarray:
         raise DatasetError(f"{path}: TIFF compression {_tag_name(page.compression)} with predictor "
                            f"{_tag_name(page.predictor)} needs the optional 'imagecodecs' package "
                            f"(pip install imagecodecs)")
+    want = np.dtype(page.dtype).newbyteorder("=")
+    raw = math.prod(page.shape) * want.itemsize
+    if path.stat().st_size > 4 * raw + (1 << 20):  # OpenCV decodes from memory: the whole file is read
+        raise DatasetError(f"{path}: TIFF file ({path.stat().st_size} bytes) is far larger than its first image "
+                           f"({raw} bytes); refusing to read it")
     log_level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # libtiff's warnings would garble the line
     try:
         arr = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     finally:
         cv2.utils.logging.setLogLevel(log_level)
-    want = np.dtype(page.dtype).newbyteorder("=")
     if arr is not None and arr.ndim == 3 and arr.shape[2] in (3, 4):
         arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
     if arr is None or arr.shape != tuple(page.shape) or arr.dtype != want:

@@ -209,3 +209,11 @@ def test_fallback_gives_rgb_tiffs_in_rgb_order(tmp_path):
     with tifffile.TiffFile(path) as t:
         np.testing.assert_array_equal(_read_tiff_libtiff(path, t.pages[0]), rgb)
     np.testing.assert_array_equal(read_raw_array(path), rgb)
+
+
+def test_fallback_refuses_a_file_far_larger_than_its_image(tmp_path):
+    """OpenCV decodes from memory; a small image with gigabytes behind it is not read whole."""
+    path = tmp_path / "x.tif"
+    path.write_bytes(_cv2(".tif", np.ones((20, 30), np.uint16), 5) + b"\0" * (2 << 20))
+    with tifffile.TiffFile(path) as t, pytest.raises(DatasetError, match="far larger than its first image"):
+        _read_tiff_libtiff(path, t.pages[0])
