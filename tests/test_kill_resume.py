@@ -18,6 +18,7 @@ import sys
 import threading
 from pathlib import Path
 
+import pytest
 import torch
 
 from data.format import KILL_AT_WRITE_ENV
@@ -100,7 +101,19 @@ class Run:
         return "".join(self.log)[-3000:]
 
 
-def test_killed_runs_resume_bit_exact(tmp_path):
+@pytest.fixture
+def sigint_reaches_children():
+    """A job started in the background (``cmd &``, nohup, some CI runners) inherits SIGINT ignored, and so
+    would the runs it starts: Python keeps an ignored SIGINT ignored. A handler here is reset to the default
+    in each child, whose Python then raises KeyboardInterrupt on Ctrl-C as in a terminal."""
+    old = signal.getsignal(signal.SIGINT)
+    if old == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
+def test_killed_runs_resume_bit_exact(tmp_path, sigint_reaches_children):
     data = write_dataset(tmp_path / "d", n_train=3, n_val=1, seed=2)
     base = ["--data_dir", str(data), *RUN]
     # Reference: one uninterrupted run, in this process (same single thread as the children).
