@@ -16,8 +16,10 @@ from packaging.version import Version
 
 ROOT = Path(__file__).resolve().parents[1]
 LOCAL = {"data", "utils", "models", "tests", "main", "realtime", "docs"}
-# ROS's Python packages come from the system's ROS install (apt), not from pip; capture.py checks for them
-SYSTEM_ONLY = {"rospy", "rclpy", "sensor_msgs"}
+# ROS's Python packages come from the system's ROS install (apt, .ci/run), not from pip; utils/ros_client.py finds them
+# (ROS 1 and ROS 2 client libraries, message packages, and ROS 2's launch for utils/ros_launch/)
+SYSTEM_ONLY = {"rospy", "rosgraph", "rclpy", "launch", "builtin_interfaces", "sensor_msgs", "std_msgs",
+               "geometry_msgs", "visualization_msgs"}
 # imported by development tools only (benchmark peer, experiment plots) and by the tests
 DEV_ONLY = {"stacked_hourglass", "matplotlib", "pytest", "hypothesis", "imagecodecs"}
 # packages whose version changes the generated dataset or the results: the lock must pin them
