@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import re
+import sys
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -493,6 +494,54 @@ def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray, *, compress_level: i
     atomic_write_bytes(path, buf.getvalue())
 
 
+# --- the samples of a split folder -------------------------------------------------
+DEPTH_NAMES = ("{}.tif", "{}.tiff", "{}.npy", "{}_depth.tif", "{}_depth.png", "{}_depth.npy")
+RGB_NAMES = ("{}.png", "{}_rgb.png")
+
+
+@dataclass(frozen=True)
+class SampleFiles:
+    name: str
+    csv: Path
+    depth: Path | None
+    rgb: Path | None
+
+
+def list_samples(split_dir: str | os.PathLike) -> list[SampleFiles]:
+    """The samples of a split folder, matched by stem, in natural order."""
+    d = Path(split_dir)
+    if not d.is_dir():
+        raise DatasetError(f"{d}: dataset folder not found")
+    out = []
+    for label in sorted(d.glob("*.csv"), key=lambda p: natural_key(p.name)):
+        stem = label.stem
+        depth = next((d / n.format(stem) for n in DEPTH_NAMES if (d / n.format(stem)).is_file()), None)
+        rgb = next((d / n.format(stem) for n in RGB_NAMES if (d / n.format(stem)).is_file()), None)
+        out.append(SampleFiles(stem, label, depth, rgb))
+    unlabelled = _unlabelled_samples(d, {s.name for s in out})
+    if not out:
+        extra = f" ({len(unlabelled)} with images but no CSV)" if unlabelled else ""
+        raise DatasetError(f"{d}: no samples (imageN.csv with imageN.tif / imageN.png) found{extra}")
+    if unlabelled:
+        print(f"warning: {d}: {len(unlabelled)} image(s) have no label CSV beside them and are not used: "
+              f"{', '.join(unlabelled[:3])}{', ...' if len(unlabelled) > 3 else ''}", file=sys.stderr)
+    return out
+
+
+def _unlabelled_samples(d: Path, labelled: set[str]) -> list[str]:
+    """Stems of the depth or RGB files (any name form above) that have no CSV, in natural order."""
+    forms = [n.format("") for n in (*DEPTH_NAMES, *RGB_NAMES)]  # ".tif", "_depth.png", ...
+    stems = set()
+    for p in d.iterdir():
+        if p.name.startswith(".") or not p.is_file():
+            continue  # hidden and temporary files
+        cands = [p.name[:-len(f)] for f in forms if p.name.endswith(f) and len(p.name) > len(f)]
+        if cands and not any(c in labelled for c in cands):
+            stems.add(min(cands, key=len))
+    return sorted(stems, key=natural_key)
+
+
+
 # --- dataset fingerprint --------------------------------------------------------
 FINGERPRINT_SPLITS = ("train_dataset", "val_dataset")
 
@@ -506,8 +555,6 @@ def fingerprint_manifest(root: str | os.PathLike) -> str:
     ``<SHA-256 of the file in hex>  <split>/<file name>``, exactly as ``sha256sum`` prints it.
     """
     import hashlib
-
-    from data.dataset import list_samples  # which files make a sample is the loader's rule
 
     root = Path(root)
     splits = [s for s in FINGERPRINT_SPLITS if (root / s).is_dir()]

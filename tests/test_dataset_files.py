@@ -15,7 +15,7 @@ import pytest
 from data.dataset import list_samples
 from data.format import DatasetError, dataset_fingerprint, fingerprint_manifest, write_depth_tif
 from data.synthetic import GenParams, generate
-from tests.tiny_data import write_dataset
+from data.tiny import write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 

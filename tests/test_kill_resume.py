@@ -22,8 +22,8 @@ import pytest
 import torch
 
 from data.format import KILL_AT_WRITE_ENV
+from data.tiny import write_dataset
 from tests.test_reliability import ENV, ROOT, TINY
-from tests.tiny_data import write_dataset
 from utils.checkpoint import read_checkpoint
 from utils.config import parse_config
 
