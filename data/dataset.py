@@ -17,7 +17,19 @@ import torch
 from torch.utils.data import Dataset
 
 from data import transforms as T
-from data.format import CANVAS, CropBox, DatasetError, natural_key, read_corners_csv, read_depth, read_rgb
+from data.format import (  # noqa: F401 (the sample files' names and listing are also read from here)
+    CANVAS,
+    DEPTH_NAMES,
+    RGB_NAMES,
+    CropBox,
+    DatasetError,
+    SampleFiles,
+    list_samples,
+    natural_key,
+    read_corners_csv,
+    read_depth,
+    read_rgb,
+)
 from data.preprocess import (  # noqa: F401 (the normalisation's names are also read from here)
     DEPTH_NORMS,
     HEIGHT_RANGE_M,
@@ -29,33 +41,6 @@ from data.preprocess import (  # noqa: F401 (the normalisation's names are also 
     table_plane_inverse,
 )
 from data.targets import gaussian_heatmap
-
-DEPTH_NAMES = ("{}.tif", "{}.tiff", "{}.npy", "{}_depth.tif", "{}_depth.png", "{}_depth.npy")
-RGB_NAMES = ("{}.png", "{}_rgb.png")
-
-
-@dataclass(frozen=True)
-class SampleFiles:
-    name: str
-    csv: Path
-    depth: Path | None
-    rgb: Path | None
-
-
-def list_samples(split_dir: str | os.PathLike) -> list[SampleFiles]:
-    """The samples of a split folder, matched by stem, in natural order."""
-    d = Path(split_dir)
-    if not d.is_dir():
-        raise DatasetError(f"{d}: dataset folder not found")
-    out = []
-    for csv in sorted(d.glob("*.csv"), key=lambda p: natural_key(p.name)):
-        stem = csv.stem
-        depth = next((d / n.format(stem) for n in DEPTH_NAMES if (d / n.format(stem)).is_file()), None)
-        rgb = next((d / n.format(stem) for n in RGB_NAMES if (d / n.format(stem)).is_file()), None)
-        out.append(SampleFiles(stem, csv, depth, rgb))
-    if not out:
-        raise DatasetError(f"{d}: no samples (imageN.csv with imageN.tif / imageN.png) found")
-    return out
 
 
 @dataclass
