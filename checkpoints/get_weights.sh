@@ -10,7 +10,7 @@
 # Nothing here runs by itself: a download happens only when you run this with --url.
 set -euo pipefail
 
-SHIPPED_SHA256="e43f05b1d3dc71142ae01bb1d6a49ed95316bad56072b53a7e5b6f361d1a41b5"
+SHIPPED_SHA256="9665afd1e4781725ee21d201922b26391066e2b7ffc25384e011a8e38631fd19"
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 url=""
