@@ -29,9 +29,9 @@ from data.format import (
     write_corners_csv,
     write_depth_tif,
 )
-from data.render import Camera, render, shade_rgb, tape_footprint
+from data.render import Camera, render, shade_rgb
 from data.sensor import SensorParams, apply_sensor
-from data.synthetic_common import _low_sat_colour, _round, labels_from_render
+from data.synthetic_common import _low_sat_colour, _round, corner_records, labels_from_render
 
 GENERATOR_VERSION = "1.1"  # 1.1: triangular RGB noise (depth and labels as in 1.0)
 STATE_DIR = ".synthetic"  # run parameters, per-sample records and partial files, for --resume
@@ -146,10 +146,6 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
     ambient = float(rng.uniform(0.3, 0.5))
     rgb = shade_rgb(rend, towel_rgb, table_rgb, light, ambient, rng, float(rng.uniform(1.5, 4.0)))
     labels, counts = labels_from_render(rend.tape, params.min_tape_px)
-    rcz = cam.project(cloth.corners())
-    geo = rcz[:, :2] - np.array([crop.top, crop.left])
-    seen_full = np.array([np.count_nonzero(rend.tape == k) for k in range(4)])
-    foot = np.array([tape_footprint(cloth, cam, k) for k in range(4)])
     meta = {
         "index": index,
         "attempt": attempt,
@@ -160,16 +156,7 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
         "camera": cam.to_dict(),
         "colours": {"towel": np.round(towel_rgb, 3).tolist(), "table": np.round(table_rgb, 3).tolist(),
                     "light": np.round(light, 6).tolist(), "ambient": round(ambient, 6)},
-        "corners": {
-            name: {
-                "label": None if not np.isfinite(labels[k, 0]) else [round(float(v), 3) for v in labels[k]],
-                "geometric": [round(float(v), 3) for v in geo[k]],
-                "tape_px_in_crop": int(counts[k]),
-                "tape_px_unoccluded": int(foot[k]),
-                "seen_fraction": round(float(seen_full[k]) / foot[k], 4) if foot[k] else 0.0,
-            }
-            for k, name in enumerate(COLORS)
-        },
+        "corners": corner_records(cloth, cam, rend, labels, counts),
     }
     return {"depth": depth, "rgb": rgb, "labels": labels, "render": rend, "cloth": cloth, "camera": cam}, meta
 

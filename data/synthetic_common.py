@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data.format import DEFAULT_CROP
+from data.format import COLORS, DEFAULT_CROP
 
 
 def _low_sat_colour(rng: np.random.Generator, hue: tuple[float, float], sat: tuple[float, float],
@@ -45,3 +45,23 @@ def _round(obj):
     if isinstance(obj, np.generic):
         return _round(obj.item())
     return obj
+
+
+def corner_records(cloth, cam, rend, labels: np.ndarray, counts: np.ndarray, crop=DEFAULT_CROP) -> dict:
+    """Per tape colour: the label, the geometric corner in crop pixels, the tape pixels seen in the crop,
+    the pixels the tape would cover unoccluded, and the seen fraction (the meta record's ``corners``)."""
+    from data.render import tape_footprint
+
+    geo = cam.project(cloth.corners())[:, :2] - np.array([crop.top, crop.left])
+    seen_full = np.array([np.count_nonzero(rend.tape == k) for k in range(4)])
+    foot = np.array([tape_footprint(cloth, cam, k) for k in range(4)])
+    return {
+        name: {
+            "label": None if not np.isfinite(labels[k, 0]) else [round(float(v), 3) for v in labels[k]],
+            "geometric": [round(float(v), 3) for v in geo[k]],
+            "tape_px_in_crop": int(counts[k]),
+            "tape_px_unoccluded": int(foot[k]),
+            "seen_fraction": round(float(seen_full[k]) / foot[k], 4) if foot[k] else 0.0,
+        }
+        for k, name in enumerate(COLORS)
+    }

@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from data.cloth import Cloth, place
-from data.format import COLORS, DEFAULT_CROP
-from data.render import Camera, shade_rgb, tape_footprint
+from data.format import DEFAULT_CROP
+from data.render import Camera, shade_rgb
 from data.scene import Table, random_clutter, render_scene
 
 
@@ -162,7 +162,7 @@ def _second_cloth(params, cam: Camera, towel_xy: np.ndarray, towel_r: float, rng
 def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> tuple[dict, dict]:
     """One draw of the wide profile: arrays (depth, rgb, labels, render, cloth, camera) and the meta record."""
     from data.sensor import apply_family, family_params
-    from data.synthetic_common import _low_sat_colour, _round, labels_from_render
+    from data.synthetic_common import _low_sat_colour, _round, corner_records, labels_from_render
 
     w = WideParams.from_overrides(params.wide)
     crop = DEFAULT_CROP
@@ -225,10 +225,6 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
     ambient = float(rng.uniform(0.3, 0.5))
     rgb = shade_rgb(rend, towel_rgb, table_rgb, light, ambient, rng, float(rng.uniform(1.5, 4.0)))
     labels, counts = labels_from_render(rend.tape, params.min_tape_px)
-    rcz = cam.project(cloth.corners())
-    geo = rcz[:, :2] - np.array([crop.top, crop.left])
-    seen_full = np.array([np.count_nonzero(rend.tape == k) for k in range(4)])
-    foot = np.array([tape_footprint(cloth, cam, k) for k in range(4)])
     apparent = cam.fx * length / dist
     meta = {
         "index": index,
@@ -248,16 +244,7 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
                     "second_cloth": other_rec is not None, "state": kind},
         "colours": {"towel": np.round(towel_rgb, 3).tolist(), "table": np.round(table_rgb, 3).tolist(),
                     "light": np.round(light, 6).tolist(), "ambient": round(ambient, 6)},
-        "corners": {
-            name: {
-                "label": None if not np.isfinite(labels[k, 0]) else [round(float(v), 3) for v in labels[k]],
-                "geometric": [round(float(v), 3) for v in geo[k]],
-                "tape_px_in_crop": int(counts[k]),
-                "tape_px_unoccluded": int(foot[k]),
-                "seen_fraction": round(float(seen_full[k]) / foot[k], 4) if foot[k] else 0.0,
-            }
-            for k, name in enumerate(COLORS)
-        },
+        "corners": corner_records(cloth, cam, rend, labels, counts),
     }
     return {"depth": depth, "rgb": rgb, "labels": labels, "render": rend, "cloth": cloth, "camera": cam}, meta
 
