@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from data.cloth import grid_faces
 from data.render import Camera, Render, rasterize_sparse, render_layers
 
 
@@ -142,8 +143,6 @@ def render_scene(cloth, cam: Camera, table: Table, extras: list[Mesh], others: l
     background = table.depth(cam)
     meshes = list(extras)
     for o in others:
-        from data.cloth import grid_faces
-
         ny, nx = o.grid
         meshes.append(Mesh(o.verts.reshape(-1, 3), grid_faces(ny, nx)))
     if meshes:

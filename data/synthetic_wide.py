@@ -119,8 +119,8 @@ def _make_cloth(engine: str, kind: str, length: float, width: float, tape: float
     raise ValueError(f"unknown engine {engine!r}; expected physics or procedural")
 
 
-def _second_cloth(params, cam: Camera, towel_xy: np.ndarray, towel_r: float, rng: np.random.Generator,
-                  table: Table) -> tuple[list[Cloth], dict | None]:
+def _second_cloth(cam: Camera, towel_xy: np.ndarray, towel_r: float, rng: np.random.Generator
+                  ) -> tuple[list[Cloth], dict | None]:
     """An untaped cloth partly in view whose corners all fall outside the crop (so no label is missing)."""
     from data.sim_procedural import make_state
 
@@ -202,7 +202,7 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
             clutter = [m for m in clutter if (np.asarray(m.info["centre_xy"]) - table.edge_point) @ n < -0.05]
     others, other_rec = [], None
     if rng.uniform() < w.second_cloth_prob:
-        others, other_rec = _second_cloth(params, cam, centre_xy, towel_r, rng, table)
+        others, other_rec = _second_cloth(cam, centre_xy, towel_r, rng)
 
     rend = render_scene(cloth, cam, table, clutter, others)
     family = _choice(rng, w.sensor_mix)

@@ -76,7 +76,7 @@ def test_the_second_cloth_shows_in_the_crop_but_none_of_its_corners():
     cam, _ = draw_camera(WideParams(tilt_range_deg=(0, 5)), rng)
     placed = 0
     for k in range(10):
-        others, rec = _second_cloth(GenParams(), cam, np.array([0.0, 0.0]), 0.3, np.random.default_rng(k), Table())
+        others, rec = _second_cloth(cam, np.array([0.0, 0.0]), 0.3, np.random.default_rng(k))
         if not others:
             continue
         placed += 1
