@@ -97,8 +97,9 @@ def _val_batches(cfg):
                                                                   "or TOWEL_DATA_DIR=its folder)")
 def test_shipped_model_fast_path_over_the_validation_split() -> None:
     """fp32 model against the fused bf16 path on the 88 validation images: the same report metrics, F1
-    counts within one corner; the same top-4 peaks except near-ties (fp32 values within 0.5%) and flat tops (moved at most 3
-    input px); heatmaps within 0.05 of the fp32 ones (the heatmap's peak is 1); and on both, the batched
+    counts within one corner; the same top-4 peaks except near-ties (fp32 values within 0.5%) and flat
+    tops (moved at most 3 input px); heatmaps within 0.05 of the fp32 ones (the heatmap's peak is 1); and
+    on both, the batched
     peak finder's peaks equal the numpy reference's."""
     from utils.config import Config
     from utils.engine import EvalSettings, peaks_in_image_frame
