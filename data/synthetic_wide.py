@@ -218,7 +218,8 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
     albedo = np.full(rend.depth.shape, float(table_rgb.mean()) / 255.0, np.float32)
     albedo[rend.cloth] = float(towel_rgb.mean()) / 255.0
     albedo[rend.tape >= 0] = 0.6
-    normals = _camera_normals(rend, cam)
+    # only time of flight reads the normals (the others take the incidence from depth or ignore it)
+    normals = _camera_normals(rend, cam) if family == "time_of_flight" else None
     depth = apply_family(family, rend.depth, cam.fx, rng, albedo=albedo, normals=normals, params=sensor)
     light = np.array([rng.normal(0, 0.35), rng.normal(0, 0.35), 1.0])
     light /= np.linalg.norm(light)
