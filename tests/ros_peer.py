@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -50,7 +51,8 @@ def main() -> int:
     ap.add_argument("--intrinsics", required=True)
     ap.add_argument("--out_ns", default="", help="the node's output topics' prefix; empty: record nothing")
     args = ap.parse_args()
-    client = connect(ros_flavour() or "rospy", "ros_test_peer", ["ros_peer"])
+    # a name of its own: a second node registering the same name makes the master shut the first one down
+    client = connect(ros_flavour() or "rospy", f"ros_test_peer_{os.getpid()}", ["ros_peer"])
     frames = load_folder(args.dir)
     intrinsics = [float(v) for v in args.intrinsics.split(",")]
     cam = CameraPublisher(client, args.depth_topic, args.rgb_topic, args.info_topic, intrinsics)
@@ -91,6 +93,11 @@ def main() -> int:
             need = pubs[:] if not cmd.get("no_info") else [p for p in pubs if p is not cam.pub_info]
             out["ok"] = wait_until(lambda: all(client.has_subscribers(p) for p in need)  # noqa: B023
                                    and all(sb.get_num_connections() > 0 for sb in subs), cmd.get("timeout", 30))
+            if out["ok"] and not cmd.get("no_info"):
+                # once more now that the node is connected, as a camera driver sends camera_info with every frame:
+                # under load the latched copy was seen never to arrive (2 of 5 full-suite runs) although both ends
+                # counted the link, and a node must not depend on the latch anyway
+                cam.pub_info.publish(cam.camera_info(frames[0][1].shape[:2], client.now()))
         elif c == "publish":
             _name, raw, rgb = frames[cmd["i"]]
             out["stamp"] = cam.publish(raw, rgb if cmd.get("rgb", True) else None)

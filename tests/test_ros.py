@@ -91,6 +91,7 @@ class Proc:
     """A subprocess whose stdout and stderr lines are collected by threads, to wait on."""
 
     def __init__(self, cmd: list[str], env: dict, stdin: bool = False, cwd: Path = ROOT):
+        self.env = env
         self.p = subprocess.Popen(cmd, cwd=cwd, env=env, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
                                   start_new_session=True)
@@ -120,7 +121,8 @@ class Proc:
             ok = self.cond.wait_for(lambda: found() is not None or self.p.poll() is not None, timeout)
             hit = found()
         assert hit is not None, (f"no line {pattern!r} (x{count}) on std{key} within {timeout} s (ok {ok}); "
-                                 f"exit {self.p.poll()}; stderr:\n" + "\n".join(self.lines["err"][-30:]))
+                                 f"exit {self.p.poll()}; stderr:\n" + "\n".join(self.lines["err"][-30:])
+                                 + ros_log_tail(self.env))
         return hit
 
     def cpu_s(self) -> float:
@@ -166,43 +168,71 @@ class Peer(Proc):
                 self.kill()
 
 
+def ros_log_tail(env: dict, files: int = 4, lines: int = 25) -> str:
+    """The ends of the newest rospy log files (connections, callbacks' errors), for a failure's message."""
+    logs = sorted(Path(env.get("ROS_LOG_DIR", "/nonexistent")).rglob("*.log"), key=lambda f: f.stat().st_mtime)
+    return "".join(f"\n--- {f.name}:\n" + "\n".join(f.read_text(errors="replace").splitlines()[-lines:])
+                   for f in logs[-files:])
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _master_up(uri: str) -> bool:
+def _master_pid(uri: str) -> int | None:
     try:
-        return xmlrpc.client.ServerProxy(uri).getPid("/test")[0] == 1
+        code, _msg, pid = xmlrpc.client.ServerProxy(uri).getPid("/test")
+        return int(pid) if code == 1 else None
     except OSError:
-        return False
+        return None
+
+
+def _parent_pid(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+def _start_roscore(home: Path) -> tuple[subprocess.Popen, dict]:
+    """roscore on a free port, and the environment that points at it; retried on another port when another
+    run's master takes ours between our choosing it and roscore binding it (ours then exits)."""
+    for _attempt in range(5):
+        port = _free_port()
+        env = {**os.environ, "ROS_MASTER_URI": f"http://localhost:{port}", "ROS_HOME": str(home),
+               "ROS_LOG_DIR": str(home / "log"), "ROS_HOSTNAME": "localhost", "PYTHONUNBUFFERED": "1"}
+        env.pop("ROS_IP", None)
+        with open(home / "roscore.log", "w") as log:
+            core = subprocess.Popen(["roscore", "-p", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, start_new_session=True)
+        end = time.monotonic() + 60
+        while core.poll() is None and time.monotonic() < end:
+            pid = _master_pid(env["ROS_MASTER_URI"])
+            # ours, not another run's master on the port (its nodes and ours would share names and kick each other)
+            if pid is not None and _parent_pid(pid) == core.pid:
+                return core, env
+            time.sleep(0.1)  # polls a condition: our master answers
+        _stop(core)
+    raise AssertionError("roscore did not start on a port of its own:\n" + (home / "roscore.log").read_text())
+
+
+def _stop(core: subprocess.Popen) -> None:
+    if core.poll() is None:
+        os.killpg(core.pid, signal.SIGINT)  # roscore stops rosmaster and rosout, its children
+    try:
+        core.wait(20)
+    except subprocess.TimeoutExpired:
+        os.killpg(core.pid, signal.SIGKILL)
+        core.wait(20)
 
 
 @pytest.fixture(scope="module")
 def ros_env(tmp_path_factory):
-    """A running roscore on a free port; the environment for processes that use it (ours is left alone)."""
-    home = tmp_path_factory.mktemp("ros_home")
-    port = _free_port()
-    env = {**os.environ, "ROS_MASTER_URI": f"http://localhost:{port}", "ROS_HOME": str(home),
-           "ROS_LOG_DIR": str(home / "log"), "ROS_HOSTNAME": "localhost", "PYTHONUNBUFFERED": "1"}
-    env.pop("ROS_IP", None)
-    with open(home / "roscore.log", "w") as log:
-        core = subprocess.Popen(["roscore", "-p", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+    """A running roscore of our own; the environment for processes that use it (ours is left alone)."""
+    core, env = _start_roscore(tmp_path_factory.mktemp("ros_home"))
     try:
-        end = time.monotonic() + 60
-        while not _master_up(env["ROS_MASTER_URI"]):
-            assert core.poll() is None and time.monotonic() < end, (home / "roscore.log").read_text()
-            time.sleep(0.1)  # polls a condition: the master answers
         yield env
     finally:
-        os.killpg(core.pid, signal.SIGINT)  # roscore stops rosmaster and rosout, its children
-        try:
-            core.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(core.pid, signal.SIGKILL)
-            core.wait(20)
+        _stop(core)
 
 
 @pytest.fixture(scope="module")
@@ -254,13 +284,33 @@ def assert_matches(poses: dict, ref: dict) -> None:
         assert xyz[2] == pytest.approx(c["depth_m"], abs=1e-4)
 
 
+@needs_ros
+def test_roscore_fixture_never_takes_another_runs_master(tmp_path, monkeypatch):
+    """A port taken by another master between choosing and binding it: the fixture moves on, never using it."""
+    taken = _free_port()
+    other = subprocess.Popen(["roscore", "-p", str(taken)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, start_new_session=True,
+                             env={**os.environ, "ROS_HOME": str(tmp_path / "other"), "ROS_HOSTNAME": "localhost"})
+    try:
+        end = time.monotonic() + 60
+        while _master_pid(f"http://localhost:{taken}") is None:
+            assert other.poll() is None and time.monotonic() < end
+            time.sleep(0.1)  # polls a condition: the other master answers
+        ports = iter([taken])
+        real = _free_port
+        monkeypatch.setattr(sys.modules[__name__], "_free_port", lambda: next(ports, None) or real())
+        core, env = _start_roscore(tmp_path)
+        try:
+            uri = env["ROS_MASTER_URI"]
+            assert uri != f"http://localhost:{taken}" and _parent_pid(_master_pid(uri)) == core.pid
+        finally:
+            _stop(core)
+    finally:
+        _stop(other)
+
+
 # --- the node -----------------------------------------------------------------------------------
 @needs_ros
-# Known intermittent failure (2 of 5 full-suite runs on the loaded 2-core machine, never when run alone): the node's
-# subscriber registers yet receives nothing, not even the latched camera_info, and warns "no depth image yet" for
-# 90 s. Until that race is found it runs only on request, so that it cannot turn CI red at random.
-@pytest.mark.skipif(os.environ.get("TOWEL_ROS_FLAKY") != "1",
-                    reason="intermittent subscriber race under load (see comment); run with TOWEL_ROS_FLAKY=1")
 def test_node_publishes_the_corners_of_the_folder_run(ros_env, ckpt, frames_dir, reference):
     ns = "cam_a"
     out_ns = f"/corners_{ns}"
