@@ -18,7 +18,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        if cfg.train:
+        if cfg.run.train:
             from utils.train import fit
 
             fit(cfg, given)
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
 
             run_evaluation(cfg, given)
     except (DatasetError, CheckpointError, FloatingPointError, RuntimeError, OSError, ValueError) as e:
-        if cfg.debug:
+        if cfg.run.debug:
             raise
         if isinstance(e, (RuntimeError, ValueError)) and not isinstance(e, ConfigError) and not _is_user_error(e):
             raise

@@ -36,6 +36,7 @@ from utils.inference import (
     detection_record,
     parse_intrinsics,
 )
+from utils.metrics import MIN_DISTANCE
 from utils.optional import MissingPackageError
 
 EXIT_BAD_INPUT = 2
@@ -53,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD,
                     help="a corner's heatmap peak must reach this (targets peak at 1.0)")
     ap.add_argument("--max_corners", type=int, default=4, help="at most this many corners per frame")
-    ap.add_argument("--min_distance", type=float, default=19.0, help="min distance between corners, crop pixels")
+    ap.add_argument("--min_distance", type=float, default=MIN_DISTANCE,
+                    help="min distance between corners, crop pixels")
     ap.add_argument("--window", type=int, default=2, help="depth median over a (2W+1)-square window")
     ap.add_argument("--intrinsics", default=None,
                     help="fx,fy,cx,cy in full-frame pixels (default: the bag's camera_info, else Xtion "

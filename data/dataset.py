@@ -40,14 +40,14 @@ from data.preprocess import (  # noqa: F401 (the normalisation's names are also 
     table_plane,
     table_plane_inverse,
 )
-from data.targets import gaussian_heatmap
+from data.targets import SIGMA, gaussian_heatmap
 
 
 @dataclass
 class DataConfig:
     crop: CropBox | None
     input_size: int = CANVAS
-    sigma: float = 7.0
+    sigma: float = SIGMA
     channels: str = "dec"
     depth: bool = True
     augment: bool = False

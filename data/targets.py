@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+SIGMA = 7.0  # the report's target std, cropped-frame pixels
+
 
 def gaussian_heatmap(corners: np.ndarray, shape: tuple[int, int], sigma: float) -> np.ndarray:
     """One heatmap (float32 HxW) with a unit-peak gaussian of std ``sigma`` on each visible corner.

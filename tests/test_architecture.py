@@ -9,7 +9,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers.cli import ROOT
+
 PACKAGES = ("models", "data", "utils", "tests")
 TOP_LEVEL = ("main", "realtime")
 

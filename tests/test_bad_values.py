@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 import main as cli
 from data.tiny import write_dataset
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers.cli import ROOT
 
 BAD = [  # (flags, what the one line must contain)
     (["--features", "15"], "--features 15"),

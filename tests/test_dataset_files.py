@@ -16,8 +16,7 @@ from data.dataset import list_samples
 from data.format import DatasetError, dataset_fingerprint, fingerprint_manifest, write_depth_tif
 from data.synthetic import GenParams, generate
 from data.tiny import write_dataset
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers.cli import ROOT
 
 
 # --- fingerprint ----------------------------------------------------------------------

@@ -19,13 +19,13 @@ import torch
 from torch.utils.data.distributed import DistributedSampler
 
 from data.tiny import write_dataset
+from tests.helpers.cli import ROOT
 from utils.checkpoint import read_checkpoint
 from utils.config import parse_config
 from utils.engine import heatmap_loss
 from utils.setup import make_dataset, model_from_config
 from utils.train import fit, seed_everything
 
-ROOT = Path(__file__).resolve().parents[1]
 N_TRAIN = 4
 
 
@@ -52,12 +52,12 @@ def _reference_epoch(args: list[str]) -> tuple[float, dict]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the same kernels' summation order as the 1-thread workers
     try:
-        seed_everything(cfg.seed)
+        seed_everything(cfg.train.seed)
         ds = make_dataset(cfg, "train", train=True)
         model = model_from_config(cfg)
-        opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
+        opt = torch.optim.RMSprop(model.parameters(), lr=cfg.train.lr)
         ds.set_epoch(0)
-        sampler = DistributedSampler(ds, num_replicas=1, rank=0, shuffle=True, seed=cfg.seed)
+        sampler = DistributedSampler(ds, num_replicas=1, rank=0, shuffle=True, seed=cfg.train.seed)
         sampler.set_epoch(0)
         order = list(sampler)  # the permutation the 2 ranks split as order[0::2], order[1::2]
         model.train()
@@ -66,7 +66,7 @@ def _reference_epoch(args: list[str]) -> tuple[float, dict]:
             opt.zero_grad(set_to_none=True)
             for i in order[k:k + 2]:
                 s = ds[i]
-                loss = heatmap_loss(model(s["image"][None]), s["target"][None], cfg.stack_loss)
+                loss = heatmap_loss(model(s["image"][None]), s["target"][None], cfg.train.stack_loss)
                 (loss / 2).backward()  # DDP averages over the 2 processes
                 losses.append(loss.item())
             opt.step()

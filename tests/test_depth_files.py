@@ -22,8 +22,7 @@ import tifffile
 from PIL import Image
 
 from data.format import FRAME_SHAPE, DatasetError, _read_tiff_libtiff, read_depth, read_raw_array
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers.cli import ROOT
 
 
 def _frames() -> dict[str, np.ndarray]:

@@ -14,11 +14,11 @@ import torch
 
 from models import fused
 from models.hourglass import StackedHourglass
+from tests.helpers.cli import ROOT
 from utils.metrics import find_peaks, find_peaks_torch
 
 pytestmark = pytest.mark.skipif(not fused.available(), reason="needs torch with oneDNN (mkldnn)")
 
-ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "checkpoints" / "best_ckpt" / "model.pth"
 DATA = Path(os.environ.get("TOWEL_DATA_DIR", ROOT / "data"))
 
@@ -106,12 +106,12 @@ def test_shipped_model_fast_path_over_the_validation_split() -> None:
     from utils.metrics import f1_at, score_image, summarize
     from utils.setup import load_for_inference
 
-    cfg = Config(data_dir=str(DATA))
+    cfg = Config.of(data_dir=str(DATA))
     model, _ = load_for_inference(str(SHIPPED), cfg, set())
     model.eval()
     net = fused.FusedHourglass(model)
-    ev = EvalSettings(cfg.min_distance, cfg.peak_threshold, cfg.match_px)
-    md = ev.min_distance * cfg.input_size / 495
+    ev = EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px)
+    md = ev.min_distance * cfg.data.input_size / 495
     peaks = {"fp32": [], "fast": []}
     scores = {"fp32": [], "fast": []}
     corners, worst = [], 0.0
@@ -139,7 +139,7 @@ def test_shipped_model_fast_path_over_the_validation_split() -> None:
     assert abs(f_fast["f1"] - f_ref["f1"]) <= 0.5
     assert abs(f_fast["threshold"] - f_ref["threshold"]) <= 0.021
     assert worst <= 0.05, worst  # bf16 weights and activations: 0.03 on the first model, 0.042 on the wide one
-    px = 495 / cfg.input_size  # crop pixels per input pixel
+    px = 495 / cfg.data.input_size  # crop pixels per input pixel
     for (a, va), (b, _) in zip(peaks["fp32"], peaks["fast"]):
         a, b, va = a[:4], b[:4], va[:4]
         assert len(a) == len(b)

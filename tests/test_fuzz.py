@@ -31,6 +31,7 @@ from data.format import (
     read_raw_array,
     read_rgb,
 )
+from tests.helpers.headers import tiff_header
 from utils.checkpoint import CheckpointError, read_checkpoint
 
 # Modest example counts keep the file well under a minute on two shared cores.
@@ -260,16 +261,6 @@ def test_image_dtypes_shapes(dtype, shape, fill, fmt):
         assert np.allclose(read_depth(path), native / 1000.0)  # a valid depth must load, big-endian included
 
 
-def _tiff_header(width: int, height: int) -> bytes:
-    """A minimal uint16 TIFF whose header claims ``width`` x ``height`` but holds 8 bytes of pixels."""
-    tags = [(256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, 16), (259, 3, 1, 1), (262, 3, 1, 1),
-            (273, 4, 1, 8 + 2 + 12 * 9 + 4), (277, 3, 1, 1), (278, 4, 1, height), (279, 4, 1, width * height * 2)]
-    ifd = struct.pack("<H", len(tags)) + b"".join(
-        struct.pack("<HHI", t, typ, n) + (struct.pack("<HH", v, 0) if typ == 3 else struct.pack("<I", v))
-        for t, typ, n, v in tags) + struct.pack("<I", 0)
-    return b"II*\x00" + struct.pack("<I", 8) + ifd + b"\x00" * 8
-
-
 def _png_header(width: int, height: int) -> bytes:
     def chunk(kind: bytes, body: bytes) -> bytes:
         return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
@@ -285,7 +276,7 @@ def _npy_header(shape) -> bytes:
     return buf.getvalue() + b"\x00" * 16
 
 
-@pytest.mark.parametrize("make", [_tiff_header, _png_header])
+@pytest.mark.parametrize("make", [tiff_header, _png_header])
 def test_huge_header_refused_before_decoding(make):
     path = _write("big.img", make(10000, 10000))
     tracemalloc.start()

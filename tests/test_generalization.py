@@ -14,18 +14,17 @@ import torch
 
 from data.seeds import TRAIN_SEED_LIMIT, is_benchmark_seed, is_training_seed
 from data.tiny import write_dataset
+from tests.helpers.cli import ROOT
 from utils import generalization as gb
 from utils.checkpoint import save_checkpoint
 from utils.config import Config
 from utils.setup import model_from_config
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def tiny_ckpt(path: Path, seed: int, data_dir: str = "") -> Path:
     """An untrained 16-feature hourglass at 64 px; ``seed`` sets its weights."""
     torch.manual_seed(seed)
-    cfg = Config(features=16, input_size=64, depth_norm="height", data_dir=data_dir)
+    cfg = Config.of(features=16, input_size=64, depth_norm="height", data_dir=data_dir)
     model = model_from_config(cfg)
     save_checkpoint(path, {"model_state_dict": model.state_dict(), "model_config": cfg.model_config(),
                            "data_config": cfg.data_config(), "config": cfg.to_dict()})
@@ -168,7 +167,7 @@ def test_benchmark_metrics_equal_main_evaluation(tmp_path):
     ck = tiny_ckpt(tmp_path / "a.pth", 1)
     from utils.evaluate import run_evaluation
 
-    ref = run_evaluation(Config(train=False, ckpt=str(ck), data_dir=str(data)), set(), show_progress=False)["val"]
+    ref = run_evaluation(Config.of(train=False, ckpt=str(ck), data_dir=str(data)), set(), show_progress=False)["val"]
     got = gb.evaluate_folder(gb.load_column("a", str(ck), "auto", "auto", 1), data / "val_dataset")
     for k in ("recall", "precision1", "precision2", "precision3", "precision4", "images", "loss"):
         assert got[k] == ref[k] or (math.isnan(got[k]) and math.isnan(ref[k])), k

@@ -23,7 +23,7 @@ import torch
 
 from data.format import KILL_AT_WRITE_ENV
 from data.tiny import write_dataset
-from tests.test_reliability import ENV, ROOT, TINY
+from tests.helpers.cli import ENV, ROOT, TINY
 from utils.checkpoint import read_checkpoint
 from utils.config import parse_config
 

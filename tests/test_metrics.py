@@ -57,12 +57,12 @@ def test_no_peaks_in_empty_or_negative_heatmap():
     assert len(find_peaks(-np.ones((20, 20)))[0]) == 0
 
 
-def test_torch_peaks_equal_reference_on_random_and_built_maps():
+def test_torch_peaks_equal_reference_on_random_and_built_maps(device):
     rng = np.random.default_rng(0)
     maps = [rng.random((64, 80)).astype(np.float32) for _ in range(3)]
     maps.append(_heat([(10, 10), (40, 60), (41, 61)], [1, 0.5, 0.5], (64, 80)))
     maps.append(np.zeros((64, 80), np.float32))
-    batch = torch.from_numpy(np.stack(maps))[:, None]
+    batch = torch.from_numpy(np.stack(maps))[:, None].to(device)
     for md in (5, 19):
         got = find_peaks_torch(batch, md, 0.1)
         for m, (pk, val) in zip(maps, got):

@@ -13,19 +13,19 @@ from utils.setup import load_pretrained_file
 
 @pytest.mark.parametrize("stacks", [1, 2, 3])
 @pytest.mark.parametrize("size", [(64, 64), (67, 93), (95, 71)])
-def test_output_shapes(stacks, size):
-    m = StackedHourglass(in_channels=3, stacks=stacks, features=16).eval()
+def test_output_shapes(stacks, size, device):
+    m = StackedHourglass(in_channels=3, stacks=stacks, features=16).eval().to(device)
     with torch.no_grad():
-        out = m(torch.rand(2, 3, *size))
+        out = m(torch.rand(2, 3, *size, device=device))
     assert len(out) == stacks
-    assert all(o.shape == (2, 1, *size) for o in out)
+    assert all(o.shape == (2, 1, *size) and o.device.type == device.type for o in out)
 
 
 @pytest.mark.parametrize("joints", [1, 16])
-def test_last_only_is_the_last_stack_exactly(joints):
+def test_last_only_is_the_last_stack_exactly(joints, device):
     torch.manual_seed(0)
-    m = StackedHourglass(in_channels=3, stacks=2, features=16, joints=joints).eval()
-    x = torch.rand(2, 3, 67, 93)
+    m = StackedHourglass(in_channels=3, stacks=2, features=16, joints=joints).eval().to(device)
+    x = torch.rand(2, 3, 67, 93, device=device)
     with torch.no_grad():
         full, last = m(x), m(x, last_only=True)
     assert len(full) == 2 and len(last) == 1

@@ -13,8 +13,8 @@ from utils.metrics import find_peaks, find_peaks_torch
 from utils.targets import gaussian_heatmap
 
 
-def _assert_same(heat: np.ndarray, md: float, rel: float) -> list:
-    got = find_peaks_torch(torch.from_numpy(heat), md, rel)
+def _assert_same(heat: np.ndarray, md: float, rel: float, device: torch.device | None = None) -> list:
+    got = find_peaks_torch(torch.from_numpy(heat).to(device), md, rel)
     assert len(got) == len(heat)
     for i, (pk, val) in enumerate(got):
         ref_pk, ref_val = find_peaks(heat[i], md, rel)
@@ -51,7 +51,7 @@ def _random_maps(rng: np.random.Generator, kind: int, b: int, h: int, w: int) ->
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_equal_to_reference_on_random_maps_sizes_and_distances(seed: int) -> None:
+def test_equal_to_reference_on_random_maps_sizes_and_distances(seed: int, device: torch.device) -> None:
     rng = np.random.default_rng(100 + seed)
     for _ in range(25):
         h, w = (int(v) for v in rng.integers(1, 70, 2))
@@ -59,7 +59,7 @@ def test_equal_to_reference_on_random_maps_sizes_and_distances(seed: int) -> Non
         heat = _random_maps(rng, kind, int(rng.integers(1, 4)), h, w)
         # (tiny distances on dense maps leave thousands of peaks: the reference's thinning is quadratic)
         md = float(rng.choice([0, 1, 2, 3, 4.5] if kind in (2, 3) else [3, 4.5, 5.5, 7, 9.8, 10, 19, 25, 40]))
-        _assert_same(heat, md, float(rng.choice([0.0, 0.1, 0.3, 0.7, 1.0])))
+        _assert_same(heat, md, float(rng.choice([0.0, 0.1, 0.3, 0.7, 1.0])), device)
 
 
 def test_equal_to_reference_at_495_on_benchmark_like_maps() -> None:

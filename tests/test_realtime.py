@@ -16,10 +16,9 @@ import realtime
 from data.dataset import CornerDataset, DataConfig
 from data.format import DEFAULT_CROP, FRAME_SHAPE, read_depth, write_depth_tif, write_rgb_png
 from data.tiny import write_dataset
-from tests.test_ingest import scenario, write_bag
+from tests.helpers.bags import scenario, write_bag
+from tests.helpers.checkpoints import tiny_checkpoint
 from utils import sources
-from utils.checkpoint import save_checkpoint
-from utils.config import DATA_KEYS, MODEL_KEYS, Config
 from utils.inference import (
     CornerDetector,
     InputSpec,
@@ -30,7 +29,6 @@ from utils.inference import (
     prepare,
     window_median_depth,
 )
-from utils.setup import model_from_dict
 from utils.targets import gaussian_heatmap
 
 OFF = (DEFAULT_CROP.top, DEFAULT_CROP.left)
@@ -38,32 +36,12 @@ SUMMARY = re.compile(r"^(\d+) frames; preprocess p50 [\d.]+ ms p95 [\d.]+ ms; ne
                      r"peaks p50 [\d.]+ ms p95 [\d.]+ ms; total p50 [\d.]+ ms p95 [\d.]+ ms; \d+\.\d fps$")
 
 
-def tiny_checkpoint(path: Path, channels: str = "dec", seed: int = 0) -> Path:
-    """A features-16, 64-px StackedHourglass saved the way training saves it."""
-    cfg = Config(features=16, input_size=64, stacks=1, channels=channels)
-    torch.manual_seed(seed)
-    model = model_from_dict(cfg.model_config())
-    for s in model.stacks:  # a stronger head than the near-zero init: distinct peaks to compare
-        torch.nn.init.normal_(s.score.weight, std=0.5)
-        torch.nn.init.constant_(s.score.bias, 1.0)  # mostly positive, so thresholds find peaks
-    payload = {"model_state_dict": model.state_dict(),
-               "model_config": {k: getattr(cfg, k) for k in MODEL_KEYS},
-               "data_config": {k: getattr(cfg, k) for k in DATA_KEYS}}
-    save_checkpoint(path, payload)
-    return path
-
-
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    return tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pth")
-
-
-@pytest.fixture(scope="module")
-def onnx_model(ckpt, tmp_path_factory) -> Path:
+def onnx_model(tiny_ckpt, tmp_path_factory) -> Path:
     from utils.export import main as export_main
 
     out = tmp_path_factory.mktemp("onnx") / "tiny.onnx"
-    assert export_main(["--ckpt", str(ckpt), "--out", str(out)]) == 0
+    assert export_main(["--ckpt", str(tiny_ckpt), "--out", str(out)]) == 0
     return out
 
 
@@ -260,22 +238,22 @@ def test_openni_camera_reading_and_missing_backend(monkeypatch):
         sources.open_source("camera:0")
 
 
-def test_ros_without_ros_gives_clear_message_and_exit_2(ckpt, monkeypatch, capsys):
+def test_ros_without_ros_gives_clear_message_and_exit_2(tiny_ckpt, monkeypatch, capsys):
     from data import capture
 
     monkeypatch.setattr(capture, "ros_flavour", lambda: None)
-    assert realtime.main(["--ckpt", str(ckpt), "--source", "ros", "--display", "off"]) == 2
+    assert realtime.main(["--ckpt", str(tiny_ckpt), "--source", "ros", "--display", "off"]) == 2
     err = capsys.readouterr().err
     assert "rospy" in err and "rclpy" in err and "rosbag:PATH" in err and "Traceback" not in err
 
 
 # --- the CLI --------------------------------------------------------------------------------
-def test_cli_bag_to_jsonl_video_and_frames(ckpt, bags, tmp_path, capsys):
+def test_cli_bag_to_jsonl_video_and_frames(tiny_ckpt, bags, tmp_path, capsys):
     out = tmp_path / "out.jsonl"
     video, pics = tmp_path / "out.mp4", tmp_path / "pics"
-    rc = realtime.main(["--ckpt", str(ckpt), "--source", f"rosbag:{bags['ros1']}", "--threshold", "0.01",
+    rc = realtime.main(["--ckpt", str(tiny_ckpt), "--source", f"rosbag:{bags['ros1']}", "--threshold", "0.01",
                         "--jsonl", str(out), "--video", str(video), "--frames", str(pics), "--display", "off",
-                        "--compare", str(ckpt)])
+                        "--compare", str(tiny_ckpt)])
     assert rc == 0
     lines = [json.loads(x) for x in out.read_text().splitlines()]
     assert [x["frame"] for x in lines] == list(range(5))
@@ -301,9 +279,9 @@ def test_cli_bag_to_jsonl_video_and_frames(ckpt, bags, tmp_path, capsys):
     assert sorted(p.name for p in pics.iterdir()) == [f"frame_{i:06d}.png" for i in range(5)]
 
 
-def test_cli_folder_stdout_and_intrinsics_flag(ckpt, tmp_path, capsys):
+def test_cli_folder_stdout_and_intrinsics_flag(tiny_ckpt, tmp_path, capsys):
     write_dataset(tmp_path / "d", n_train=2, n_val=0)
-    rc = realtime.main(["--ckpt", str(ckpt), "--source", str(tmp_path / "d"), "--threshold", "0.01",
+    rc = realtime.main(["--ckpt", str(tiny_ckpt), "--source", str(tmp_path / "d"), "--threshold", "0.01",
                         "--intrinsics", "600,600,320,240", "--display", "off", "--max_frames", "1"])
     assert rc == 0
     cap = capsys.readouterr()
@@ -316,13 +294,13 @@ def test_cli_folder_stdout_and_intrinsics_flag(ckpt, tmp_path, capsys):
 
 
 # --- fast inference: ONNX and bf16 -------------------------------------------------------------
-def test_onnx_heatmap_and_peaks_match_torch(ckpt, onnx_model):
+def test_onnx_heatmap_and_peaks_match_torch(tiny_ckpt, onnx_model):
     import onnxruntime as ort
 
     from utils.export import LastHeatmap
     from utils.inference import load_checkpoint_model
 
-    model, spec = load_checkpoint_model(ckpt)
+    model, spec = load_checkpoint_model(tiny_ckpt)
     rng = np.random.default_rng(0)
     frames = [np.full(FRAME_SHAPE, 1.0, np.float32) + rng.normal(0, 0.01, FRAME_SHAPE).astype(np.float32)
               for _ in range(2)]
@@ -336,8 +314,8 @@ def test_onnx_heatmap_and_peaks_match_torch(ckpt, onnx_model):
     assert got.shape == ref.shape == (3, 1, 64, 64)
     assert float(np.abs(got - ref).max()) < 1e-4
     kw = {"threshold": 1e-3, "min_distance": 19.0}
-    dt = CornerDetector.from_checkpoint(ckpt, **kw)
-    do = CornerDetector.from_checkpoint(ckpt, backend="onnx", onnx_path=onnx_model, **kw)
+    dt = CornerDetector.from_checkpoint(tiny_ckpt, **kw)
+    do = CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx_model, **kw)
     found = 0
     for d in frames:
         a, b = dt.detect(d), do.detect(d)
@@ -357,15 +335,15 @@ def test_onnx_backend_refuses_a_mismatched_model(tmp_path, onnx_model):
     assert realtime.main(["--ckpt", str(other), "--source", str(tmp_path), "--backend", "onnx"]) == 2
 
 
-def test_bf16_precision_runs_close_to_fp32(ckpt):
+def test_bf16_precision_runs_close_to_fp32(tiny_ckpt, device):
     from utils.runtime import cpu_has_fast_bf16
 
     if not cpu_has_fast_bf16():
         pytest.skip("no native bf16 on this CPU")
     depth = np.full(FRAME_SHAPE, 1.0, np.float32)
     depth[200:300, 250:400] = 0.95
-    a = CornerDetector.from_checkpoint(ckpt, precision="fp32").detect(depth).heat
-    b = CornerDetector.from_checkpoint(ckpt, precision="bf16").detect(depth).heat
+    a = CornerDetector.from_checkpoint(tiny_ckpt, precision="fp32", device=device.type).detect(depth).heat.cpu()
+    b = CornerDetector.from_checkpoint(tiny_ckpt, precision="bf16", device=device.type).detect(depth).heat.cpu()
     assert b.dtype == torch.float32 and torch.isfinite(b).all()
     assert float((a - b).abs().max()) < 0.05 * float(a.abs().max()) + 1e-3
     assert not torch.equal(a, b)  # bf16 really ran: not the fp32 model compared with itself
@@ -373,7 +351,7 @@ def test_bf16_precision_runs_close_to_fp32(ckpt):
 
 @pytest.mark.skipif(not (shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")),
                     reason="torch.compile on CPU needs a C++ compiler")
-def test_compiled_network_matches_eager_heatmaps_and_corners(ckpt, tmp_path, monkeypatch):
+def test_compiled_network_matches_eager_heatmaps_and_corners(tiny_ckpt, tmp_path, monkeypatch):
     """torch.compile of the folded model (fp32): same heatmaps within 1e-4, same corners."""
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))  # no cache from other runs
     depth = np.full(FRAME_SHAPE, 1.0, np.float32)
@@ -386,9 +364,9 @@ def test_compiled_network_matches_eager_heatmaps_and_corners(ckpt, tmp_path, mon
         return real_compile(model, **options)
 
     monkeypatch.setattr(torch, "compile", spy)
-    eager = CornerDetector.from_checkpoint(ckpt, precision="fp32", **kw)
+    eager = CornerDetector.from_checkpoint(tiny_ckpt, precision="fp32", **kw)
     assert compiled == []
-    comp = CornerDetector.from_checkpoint(ckpt, precision="fp32", compile=True, **kw)
+    comp = CornerDetector.from_checkpoint(tiny_ckpt, precision="fp32", compile=True, **kw)
     assert len(compiled) == 1
     for d in (depth, depth[::-1].copy()):
         a, b = eager.detect(d), comp.detect(d)
@@ -399,17 +377,17 @@ def test_compiled_network_matches_eager_heatmaps_and_corners(ckpt, tmp_path, mon
         # within one input pixel (the corners are in crop pixels: 495 / 64 = 7.7 of them at input 64)
         assert np.abs(np.array(ca) - np.array(cb)).max() <= 1 / a.prepared.geom.scale + 1e-9
     with pytest.raises(ValueError, match="--compile applies to --backend torch"):
-        CornerDetector.from_checkpoint(ckpt, backend="onnx", onnx_path=tmp_path / "x.onnx", compile=True)
+        CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=tmp_path / "x.onnx", compile=True)
 
 
-def test_compile_failure_is_a_clear_error(ckpt, tmp_path, monkeypatch, capsys):
+def test_compile_failure_is_a_clear_error(tiny_ckpt, tmp_path, monkeypatch, capsys):
     def broken_compile(model, **kw):
         def fails(*a, **k):
             raise OSError("no working C++ compiler found")
         return fails
     monkeypatch.setattr(torch, "compile", broken_compile)
     write_depth_tif(tmp_path / "image0.tif", np.full(FRAME_SHAPE, 1.0, np.float32))
-    assert realtime.main(["--ckpt", str(ckpt), "--source", str(tmp_path), "--compile", "--display", "off"]) == 2
+    assert realtime.main(["--ckpt", str(tiny_ckpt), "--source", str(tmp_path), "--compile", "--display", "off"]) == 2
     err = capsys.readouterr().err
     assert "--compile: torch.compile failed (OSError: no working C++ compiler found)" in err
     assert "run without --compile" in err

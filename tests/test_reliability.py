@@ -18,13 +18,9 @@ import torch
 import main as cli
 from data.format import CROP_SHAPE, atomic_write_bytes, format_corners_csv
 from data.tiny import make_sample, write_dataset
+from tests.helpers.cli import ENV, ROOT, TINY
 from utils.checkpoint import CheckpointError, read_checkpoint
 from utils.config import parse_config
-
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--precision", "fp32", "--features", "16", "--input_size", "64", "--workers", "0", "--batch_size", "2",
-        "--log_dir=", "--log_images", "False"]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}  # one thread: shared machine, bit-exact
 
 
 def _cli(args: list[str], timeout: float = 120, **kw) -> subprocess.CompletedProcess:
@@ -88,9 +84,9 @@ def _write_broken(d: Path, k: int, good_csv: str, depth_mm: np.ndarray) -> None:
     elif kind == 17:
         tif.write_bytes(_tiff(np.zeros(CROP_SHAPE, np.uint16)))  # every pixel invalid
     elif kind == 18:
-        from tests.test_fuzz import _tiff_header
+        from tests.helpers.headers import tiff_header
 
-        tif.write_bytes(_tiff_header(10000, 10000))
+        tif.write_bytes(tiff_header(10000, 10000))
     else:
         tif.write_bytes(_tiff(np.ones((100, 100), np.uint16)))
 

@@ -14,7 +14,8 @@ import pytest
 from packaging.requirements import Requirement
 from packaging.version import Version
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers.cli import ROOT
+
 LOCAL = {"data", "utils", "models", "tests", "main", "realtime", "docs"}
 # ROS's Python packages come from the system's ROS install (apt, .ci/run), not from pip; utils/ros_client.py finds them
 # (ROS 1 and ROS 2 client libraries, message packages, and ROS 2's launch for utils/ros_launch/)
@@ -168,7 +169,7 @@ def test_onnx_backend_without_onnxruntime_is_one_line(monkeypatch, tmp_path):
 
 def test_realtime_onnx_backend_without_onnxruntime_is_one_line(monkeypatch, capsys, tmp_path):
     import realtime
-    from tests.test_realtime import tiny_checkpoint
+    from tests.helpers.checkpoints import tiny_checkpoint
 
     ckpt = tiny_checkpoint(tmp_path / "m.pth")
     (tmp_path / "m.onnx").write_bytes(b"")

@@ -15,7 +15,7 @@ import torch
 import main as cli
 from data.tiny import write_dataset
 from utils.checkpoint import read_checkpoint
-from utils.config import ConfigError, parse_config
+from utils.config import ConfigError, parse_config, stored_flags
 from utils.setup import NOT_RESTORED, restore_training_settings
 from utils.train import fit
 
@@ -50,7 +50,7 @@ def _copy(root: Path, name: str) -> Path:
 
 def _config_and_weights(path: Path) -> tuple[dict, dict]:
     ck = read_checkpoint(path)
-    return ck["config"], ck["model_state_dict"]
+    return stored_flags(ck["config"], path), ck["model_state_dict"]
 
 
 def test_resume_with_ckpt_alone_restores_every_training_setting(runs, capsys, monkeypatch, tmp_path):
@@ -81,7 +81,7 @@ def test_data_given_resume_of_a_64px_batch2_checkpoint_trains(runs, capsys):
     root, data = runs
     ck = _copy(root, "with_data")
     assert cli.main(["--ckpt", str(ck / "hg_ckpt_0.pth"), "--data_dir", str(data)]) == 0
-    assert read_checkpoint(ck / "hg_ckpt_1.pth")["config"]["batch_size"] == 2
+    assert read_checkpoint(ck / "hg_ckpt_1.pth")["config"]["train"]["batch_size"] == 2
 
 
 def test_flags_given_again_win_and_one_line_says_so(runs, capsys):
@@ -97,8 +97,9 @@ def test_flags_given_again_win_and_one_line_says_so(runs, capsys):
     # given again with the checkpoint's value (the folder spelled otherwise): nothing to say
     assert "max_samples" not in notes[0] and "ckpt_dir" not in notes[0]
     ckpt = read_checkpoint(ck / "hg_ckpt_1.pth")
-    assert ckpt["config"]["lr"] == 0.004 and ckpt["config"]["batch_size"] == 3
-    assert ckpt["config"]["stack_loss"] == "last"  # not given: still the checkpoint's
+    stored = stored_flags(ckpt["config"], ck / "hg_ckpt_1.pth")
+    assert stored["lr"] == 0.004 and stored["batch_size"] == 3
+    assert stored["stack_loss"] == "last"  # not given: still the checkpoint's
     # the schedule continues with the given lr: 0.004 * 0.5 ** 1 in epoch 1, then the step to epoch 2
     assert ckpt["history"][-1]["lr"] == pytest.approx(0.004 * 0.5 ** 2)
     assert ckpt["optimizer_state_dict"]["param_groups"][0]["lr"] == pytest.approx(0.004 * 0.5 ** 2)

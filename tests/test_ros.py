@@ -28,7 +28,7 @@ import pytest
 
 from data.format import CROP_SHAPE, FRAME_SHAPE, read_raw_array, read_rgb
 from data.tiny import write_dataset
-from tests.test_realtime import tiny_checkpoint
+from tests.helpers.checkpoints import tiny_checkpoint
 from utils.ros_client import strip_ros_args
 from utils.ros_node import FrameSlot, info_topic_for
 

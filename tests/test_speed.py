@@ -85,7 +85,7 @@ def test_metrics_at_smaller_inputs_are_in_crop_pixels(tmp_path: Path) -> None:
     """Perfect heatmaps (the targets) at input 128 and 256 score the same, with peaks in crop pixels."""
     data = write_dataset(tmp_path / "data", n_train=1, n_val=4, seed=3)
     for size in (128, 256):
-        cfg = Config(data_dir=str(data), input_size=size, augment=False, batch_size=4)
+        cfg = Config.of(data_dir=str(data), input_size=size, augment=False, batch_size=4)
         batch = next(iter(make_loader(make_dataset(cfg, "val", train=False), cfg, False, torch.device("cpu"))))
         ev = EvalSettings()
         summary = summarize(score_batch(batch["target"], batch, ev))

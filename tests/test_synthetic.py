@@ -19,8 +19,7 @@ from data.render import Camera, render
 from data.sensor import SensorParams, apply_sensor, axial_sigma
 from data.sim_procedural import make_state, tuck_corner
 from data.synthetic import GenParams, generate, generate_sample, labels_from_render
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers.cli import ROOT
 
 
 def _params(**kw) -> GenParams:

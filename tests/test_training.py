@@ -13,13 +13,13 @@ import torch
 import main as cli
 from data.tiny import write_dataset
 from models.hourglass import fast_inference_model
+from tests.helpers.cli import ROOT
 from utils.checkpoint import read_checkpoint
 from utils.config import Config
 from utils.engine import EvalSettings, evaluate, train_one_epoch
 from utils.setup import make_dataset, make_loader, model_from_config
 from utils.train import fit
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--features", "16", "--input_size", "64", "--precision", "fp32", "--log_dir", "", "--batch_size", "2"]
 
 
@@ -27,7 +27,7 @@ def _cfg(data: Path, ckpt_dir: Path, **kw) -> Config:
     base = dict(data_dir=str(data), features=16, input_size=64, precision="fp32", batch_size=2,
                 ckpt_dir=str(ckpt_dir), log_dir="", log_images=False, seed=3, lr_step=2)
     base.update(kw)
-    return Config(**base)
+    return Config.of(**base)
 
 
 def test_resume_equals_uninterrupted(tmp_path):
@@ -68,13 +68,13 @@ def test_tiny_model_learns_its_training_samples(tmp_path, one_thread):
     """A 32-feature hourglass at 128 px reaches 100% 1-precision on its 4 samples (eval mode), and its
     metrics in bf16 equal fp32's within 1 percentage point."""
     data = write_dataset(tmp_path / "data", 4, 1, seed=1)
-    cfg = Config(data_dir=str(data), features=32, input_size=128, batch_size=2, augment=False, sigma=14,
+    cfg = Config.of(data_dir=str(data), features=32, input_size=128, batch_size=2, augment=False, sigma=14,
                  lr=2e-3)
     torch.manual_seed(0)
     ds = make_dataset(cfg, "train", train=False)
     dev = torch.device("cpu")
     model = model_from_config(cfg).to(memory_format=torch.channels_last)
-    opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.RMSprop(model.parameters(), lr=cfg.train.lr)
     # 60 epochs at 2e-3 then 30 at 2e-4: 100% with torch seeds 0-3 on these package versions; the former
     # 40 + 20 epochs at 1e-3 left its zero-output plateau too late to converge on some versions
     sched = torch.optim.lr_scheduler.StepLR(opt, 60, 0.1)
@@ -238,7 +238,8 @@ def test_earlier_run_checkpoints_are_kept_aside(tmp_path):
 
 
 @pytest.mark.parametrize("channels", ["depth", "conv"])
-def test_other_channel_modes_train(tmp_path, channels):
-    data = write_dataset(tmp_path / "data", 2, 1, seed=19)
-    out = fit(_cfg(data, tmp_path / "ck", num_epochs=1, channels=channels), set(), show_progress=False)
+def test_other_channel_modes_train(tiny_dataset, tmp_path, channels, device):
+    data = tiny_dataset(2, 1, seed=19)
+    out = fit(_cfg(data, tmp_path / "ck", num_epochs=1, channels=channels, device=device.type), set(),
+              show_progress=False)
     assert np.isfinite(out["history"][0]["train_loss"])

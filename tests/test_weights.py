@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import subprocess
-from pathlib import Path
 
 import pytest
 import torch
 
+from tests.helpers.cli import ROOT
 from utils.checkpoint import load_model_state, read_checkpoint
 from utils.setup import model_from_dict
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "checkpoints" / "get_weights.sh"
 SHIPPED = ROOT / "checkpoints" / "best_ckpt" / "model.pth"
 

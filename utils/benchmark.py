@@ -360,8 +360,8 @@ def bench_loader(args, rows: list[Row], rates: dict, tmp: Path) -> None:
     batch = 4
     for size in args.train_sizes:
         for workers in (0, 2):
-            cfg = Config(data_dir=str(data), input_size=size, channels="dec", augment=True, workers=workers,
-                         batch_size=batch, max_samples=args.loader_samples)
+            cfg = Config.of(data_dir=str(data), input_size=size, channels="dec", augment=True, workers=workers,
+                            batch_size=batch, max_samples=args.loader_samples)
             ds = make_dataset(cfg, "train", train=True)
             ds.set_epoch(1)
             loader = make_loader(ds, cfg, shuffle=True, device=torch.device("cpu"))

@@ -1,82 +1,213 @@
 """One typed configuration for a run, its command-line flags, and what a checkpoint stores.
 
-Every constant of the method (crop box, sigma, match radius, ...) has its default here
-and is exposed as a flag; a checkpoint keeps the model and data parts so it alone
-rebuilds its model and preprocessing.
+A run's configuration is a :class:`Config` of typed sections (``cfg.data``, ``cfg.model``,
+``cfg.train``, ``cfg.peaks``, ``cfg.eval``, ``cfg.run``). Each field is one flag: its name is the
+flag's (flags stay flat: ``--lr``, not ``--train.lr``), its default the method's constant, and its
+help, choices and checkpoint role live in the field's metadata, the one table the parser, the
+README's flag table, the checks and the checkpoint reader all read. A checkpoint keeps the model
+and data parts so it alone rebuilds its model and preprocessing.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import asdict, dataclass, fields
+import os
+from dataclasses import asdict, dataclass, field, fields
 
 from data.format import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
+from data.targets import SIGMA
+from utils.metrics import F1_PX, MATCH_PX, MIN_DISTANCE, PEAK_THRESHOLD
 
-MODEL_KEYS = ("channels", "depth", "stacks", "blocks", "features", "joints")
-DATA_KEYS = ("crop", "input_size", "sigma", "channels", "depth", "depth_norm")
+
+def opt(default, help: str, choices: tuple[str, ...] = (), stored: tuple[str, ...] = (),
+        restore: bool = True, path: bool = False):
+    """A flag: ``stored`` names the checkpoint dicts that keep it besides ``config`` (``model_config``,
+    ``data_config``); ``restore`` False: resuming never takes it from the checkpoint (it belongs to one
+    invocation, not to the training run); ``path``: compared as the path it names."""
+    return field(default=default, metadata={"help": help, "choices": choices, "stored": stored,
+                                            "restore": restore, "path": path})
+
+
+@dataclass
+class DataSettings:
+    data_dir: str = opt("data/", "folder holding train_dataset/ and val_dataset/", path=True)
+    depth: bool = opt(True, "True: read depth (imageN.tif); False: read the RGB image (imageN.png)",
+                      stored=("model_config", "data_config"))
+    channels: str = opt("dec", "input channels from depth: dec (depth/edges/contours), depth (3 copies), "
+                               "conv (learned 1x1 convolution from 1 to 3)", choices=("dec", "depth", "conv"),
+                        stored=("model_config", "data_config"))
+    depth_norm: str = opt("max", "depth to [0, 1]: max (divide by the maximum, the report's), height (height above "
+                                 "a table plane fitted in depth, 0..8 cm) or plane (the same above a plane fitted "
+                                 "robustly in inverse depth: exact for tilted cameras, ignores the floor and clutter)",
+                          choices=("max", "height", "plane"), stored=("data_config",))
+    crop: str = opt(str(DEFAULT_CROP), "crop box of full 480x640 frames, top,left,height,width; 'none' keeps "
+                                       "images as they are", stored=("data_config",))
+    input_size: int = opt(CANVAS, "side of the square network input; the 495 canvas is scaled to it",
+                          stored=("data_config",))
+    sigma: float = opt(SIGMA, "std of the target gaussians, in cropped-frame pixels", stored=("data_config",))
+    rotate: float = opt(0.0, "random rotation within +-DEG during training (0 = off)")
+    scale_aug: float = opt(0.0, "random zoom by a factor in [1/(1+S), 1+S] during training (0 = off)")
+    warp_aug: float = opt(0.0, "random perspective warp moving the image corners by up to this fraction of its "
+                               "size (0 = off)")
+    noise_aug: float = opt(0.0, "random depth noise up to this std (normalised units), holes and blur during "
+                                "training (0 = off)")
+    augment: bool = opt(True, "flip / crop-and-rescale / rotation augmentation of the training split")
+    workers: int = opt(0, "data loader worker processes", restore=False)
+    max_samples: int = opt(0, "use only the first N samples of each split (0 = all); for quick runs")
+    skip_bad: bool = opt(False, "check every sample before training and skip broken ones (a warning each, a count "
+                                "at the end) instead of stopping at the first")
+
+
+@dataclass
+class ModelSettings:
+    stacks: int = opt(2, "number of stacked hourglasses", stored=("model_config",))
+    blocks: int = opt(1, "residual blocks per hourglass stage", stored=("model_config",))
+    features: int = opt(256, "channels inside the hourglass", stored=("model_config",))
+    joints: int = opt(1, "heatmaps per stack before the corner head (16 with --pretrained MPII weights)",
+                      stored=("model_config",))
+    pretrained: str = opt("", "MPII checkpoint in bearpaw/pytorch-pose hg_s2_b1 layout to start from", path=True)
+
+
+@dataclass
+class TrainSettings:
+    num_epochs: int = opt(200, "number of training epochs")
+    batch_size: int = opt(1, "samples per batch")
+    lr: float = opt(5e-4, "RMSprop learning rate")
+    lr_step: int = opt(30, "divide the learning rate by 1/lr_gamma every this many epochs")
+    lr_gamma: float = opt(0.1, "learning-rate factor at each step")
+    stack_loss: str = opt("all", "all: sum the MSE of every stack's heatmap; last: only the last stack",
+                          choices=("all", "last"))
+    seed: int = opt(0, "random seed (shuffling, augmentation, initialisation)")
+    finetune: bool = opt(False, "with --ckpt while training: start from its weights with a fresh optimizer and "
+                                "epoch 0", restore=False)
+    ckpt_dir: str = opt("checkpoints/", "where hg_ckpt_{epoch}.pth and best_ckpt/model.pth are written", path=True)
+    log_dir: str = opt("logs/", "TensorBoard log folder", path=True)
+    log_images: bool = opt(True, "write input/target/prediction images to TensorBoard each epoch")
+
+
+@dataclass
+class PeakSettings:
+    min_distance: float = opt(MIN_DISTANCE, "minimum distance between two peaks, cropped-frame pixels")
+    peak_threshold: float = opt(PEAK_THRESHOLD, "a peak must reach this fraction of the heatmap's maximum")
+
+
+# threshold and f1_px only shape the F1 report line, which checkpoint selection does not use
+@dataclass
+class EvalSettings:
+    val_data: bool = opt(True, "True evaluates the validation split only, False both splits", restore=False)
+    save_imgs: bool = opt(False, "write output/imageN.png: depth | network output | RGB with the top 4 peaks",
+                          restore=False)
+    output_dir: str = opt("output/", "folder for --save_imgs pictures", restore=False)
+    match_px: float = opt(MATCH_PX, "a peak within this many cropped-frame pixels of a visible corner is a true "
+                                    "positive")
+    f1_px: float = opt(F1_PX, "radius, cropped-frame pixels, of the F1 line's one-to-one peak-corner assignment: "
+                              "a pair counts when strictly closer (the ViCoS benchmark uses 20 px)", restore=False)
+    threshold: float = opt(0.0, "F1 line: 0 reports the best of the score thresholds 0.01..0.99 (the ViCoS "
+                                "benchmark's protocol) and the one it chose; a value in (0, 1) fixes it: a peak "
+                                "counts when its heatmap value exceeds it (absolute; targets peak at 1.0)",
+                           restore=False)
+
+
+@dataclass
+class RunSettings:
+    train: bool = opt(True, "True trains, False evaluates --ckpt", restore=False)
+    ckpt: str = opt("", "checkpoint: resumed when training (unless --finetune), evaluated with --train False",
+                    restore=False)
+    device: str = opt("auto", "auto (CUDA when present), cpu or cuda", choices=("auto", "cpu", "cuda"),
+                      restore=False)
+    precision: str = opt("auto", "auto, fp32, bf16 or fp16 (autocast; bf16 uses channels_last on CPU)",
+                         choices=("auto", "fp32", "bf16", "fp16"))
+    debug: bool = opt(False, "show full tracebacks", restore=False)
+
+
+# section name -> its settings class, in the order of the flag table
+SECTIONS = {"data": DataSettings, "model": ModelSettings, "train": TrainSettings, "peaks": PeakSettings,
+            "eval": EvalSettings, "run": RunSettings}
 
 
 @dataclass
 class Config:
-    # data
-    data_dir: str = "data/"
-    depth: bool = True
-    channels: str = "dec"
-    depth_norm: str = "max"
-    crop: str = str(DEFAULT_CROP)
-    input_size: int = CANVAS
-    sigma: float = 7.0
-    rotate: float = 0.0
-    scale_aug: float = 0.0
-    warp_aug: float = 0.0
-    noise_aug: float = 0.0
-    augment: bool = True
-    workers: int = 0
-    max_samples: int = 0
-    skip_bad: bool = False
-    # model
-    stacks: int = 2
-    blocks: int = 1
-    features: int = 256
-    joints: int = 1
-    pretrained: str = ""
-    # training
-    train: bool = True
-    num_epochs: int = 200
-    batch_size: int = 1
-    lr: float = 5e-4
-    lr_step: int = 30
-    lr_gamma: float = 0.1
-    stack_loss: str = "all"
-    seed: int = 0
-    ckpt: str = ""
-    finetune: bool = False
-    ckpt_dir: str = "checkpoints/"
-    log_dir: str = "logs/"
-    log_images: bool = True
-    # evaluation
-    val_data: bool = True
-    save_imgs: bool = False
-    output_dir: str = "output/"
-    min_distance: float = 19.0
-    peak_threshold: float = 0.1
-    match_px: float = 8.0
-    f1_px: float = 20.0
-    threshold: float = 0.0
-    # runtime
-    device: str = "auto"
-    precision: str = "auto"
-    debug: bool = False
+    data: DataSettings = field(default_factory=DataSettings)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    train: TrainSettings = field(default_factory=TrainSettings)
+    peaks: PeakSettings = field(default_factory=PeakSettings)
+    eval: EvalSettings = field(default_factory=EvalSettings)
+    run: RunSettings = field(default_factory=RunSettings)
+
+    @classmethod
+    def of(cls, **flags) -> Config:
+        """A configuration from flag names (``Config.of(lr=1e-3, input_size=128)``); unknown names raise."""
+        cfg = cls()
+        for k, v in flags.items():
+            cfg.set(k, v)
+        return cfg
+
+    def get(self, flag: str):
+        return getattr(getattr(self, _section_of(flag)), flag)
+
+    def set(self, flag: str, value) -> None:
+        setattr(getattr(self, _section_of(flag)), flag, value)
+
+    def flat(self) -> dict:
+        """Every flag and its value, by flag name."""
+        return {k: self.get(k) for k in FLAGS}
 
     def model_config(self) -> dict:
-        return {k: getattr(self, k) for k in MODEL_KEYS}
+        return {k: self.get(k) for k in MODEL_KEYS}
 
     def data_config(self) -> dict:
-        return {k: getattr(self, k) for k in DATA_KEYS}
+        return {k: self.get(k) for k in DATA_KEYS}
 
     def to_dict(self) -> dict:
+        """The stored form: one dict per section."""
         return asdict(self)
+
+
+# flag name -> its field, derived from the sections (flag names are unique across them)
+FLAGS = {f.name: (section, f) for section, kind in SECTIONS.items() for f in fields(kind)}
+assert len(FLAGS) == sum(len(fields(k)) for k in SECTIONS.values()), "a flag name is in two sections"
+MODEL_KEYS = ("channels", "depth", *(k for k, (s, f) in FLAGS.items() if s == "model" and
+                                     "model_config" in f.metadata["stored"]))
+DATA_KEYS = tuple(k for k, (_, f) in FLAGS.items() if "data_config" in f.metadata["stored"])
+NOT_RESTORED = tuple(k for k, (_, f) in FLAGS.items() if not f.metadata["restore"])
+PATH_KEYS = tuple(k for k, (_, f) in FLAGS.items() if f.metadata["path"])
+
+
+def _section_of(flag: str) -> str:
+    try:
+        return FLAGS[flag][0]
+    except KeyError:
+        raise ConfigError(f"unknown setting {flag!r}") from None
+
+
+def default_of(flag: str):
+    return FLAGS[flag][1].default
+
+
+def stored_flags(stored: dict, path: str | os.PathLike) -> dict:
+    """A checkpoint's stored ``config`` as flag -> value: by sections, or flat (checkpoints before the
+    sections). A key that is no setting is an error naming the file and the key, never silently dropped."""
+    where = f"{path}: stored configuration"
+    flat: dict = {}
+    for k, v in stored.items():
+        if k in SECTIONS and isinstance(v, dict):
+            for kk, vv in v.items():
+                if kk not in FLAGS or FLAGS[kk][0] != k:
+                    raise ConfigError(f"{where} has an unknown setting {k}.{kk!s}")
+                flat[kk] = vv
+        elif k in FLAGS:
+            flat[k] = v
+        else:
+            raise ConfigError(f"{where} has an unknown setting {k!r}")
+    return flat
+
+
+def check_stored_keys(stored: dict, allowed: tuple[str, ...], what: str, path: str | os.PathLike) -> None:
+    """A checkpoint's ``model_config`` / ``data_config`` holds only the keys it may hold."""
+    extra = [k for k in stored if k not in allowed]
+    if extra:
+        raise ConfigError(f"{path}: {what} has an unknown setting {extra[0]!r} (known: {', '.join(allowed)})")
 
 
 def str2bool(v: str | bool) -> bool:
@@ -89,69 +220,6 @@ def str2bool(v: str | bool) -> bool:
     if s in ("false", "no", "n", "0", "f", "off"):
         return False
     raise argparse.ArgumentTypeError(f"expected a boolean (True/False/yes/no/1/0), got {v!r}")
-
-
-HELP = {
-    "data_dir": "folder holding train_dataset/ and val_dataset/",
-    "depth": "True: read depth (imageN.tif); False: read the RGB image (imageN.png)",
-    "channels": "input channels from depth: dec (depth/edges/contours), depth (3 copies), "
-                "conv (learned 1x1 convolution from 1 to 3)",
-    "depth_norm": "depth to [0, 1]: max (divide by the maximum, the report's), height (height above a "
-                  "table plane fitted in depth, 0..8 cm) or plane (the same above a plane fitted robustly in inverse "
-                  "depth: exact for tilted cameras, ignores the floor and clutter)",
-    "crop": "crop box of full 480x640 frames, top,left,height,width; 'none' keeps images as they are",
-    "input_size": "side of the square network input; the 495 canvas is scaled to it",
-    "sigma": "std of the target gaussians, in cropped-frame pixels",
-    "rotate": "random rotation within +-DEG during training (0 = off)",
-    "scale_aug": "random zoom by a factor in [1/(1+S), 1+S] during training (0 = off)",
-    "warp_aug": "random perspective warp moving the image corners by up to this fraction of its size (0 = off)",
-    "noise_aug": "random depth noise up to this std (normalised units), holes and blur during training (0 = off)",
-    "augment": "flip / crop-and-rescale / rotation augmentation of the training split",
-    "workers": "data loader worker processes",
-    "max_samples": "use only the first N samples of each split (0 = all); for quick runs",
-    "skip_bad": "check every sample before training and skip broken ones (a warning each, a count at "
-                "the end) instead of stopping at the first",
-    "stacks": "number of stacked hourglasses",
-    "blocks": "residual blocks per hourglass stage",
-    "features": "channels inside the hourglass",
-    "joints": "heatmaps per stack before the corner head (16 with --pretrained MPII weights)",
-    "pretrained": "MPII checkpoint in bearpaw/pytorch-pose hg_s2_b1 layout to start from",
-    "train": "True trains, False evaluates --ckpt",
-    "num_epochs": "number of training epochs",
-    "batch_size": "samples per batch",
-    "lr": "RMSprop learning rate",
-    "lr_step": "divide the learning rate by 1/lr_gamma every this many epochs",
-    "lr_gamma": "learning-rate factor at each step",
-    "stack_loss": "all: sum the MSE of every stack's heatmap; last: only the last stack",
-    "seed": "random seed (shuffling, augmentation, initialisation)",
-    "ckpt": "checkpoint: resumed when training (unless --finetune), evaluated with --train False",
-    "finetune": "with --ckpt while training: start from its weights with a fresh optimizer and epoch 0",
-    "ckpt_dir": "where hg_ckpt_{epoch}.pth and best_ckpt/model.pth are written",
-    "log_dir": "TensorBoard log folder",
-    "log_images": "write input/target/prediction images to TensorBoard each epoch",
-    "val_data": "True evaluates the validation split only, False both splits",
-    "save_imgs": "write output/imageN.png: depth | network output | RGB with the top 4 peaks",
-    "output_dir": "folder for --save_imgs pictures",
-    "min_distance": "minimum distance between two peaks, cropped-frame pixels",
-    "peak_threshold": "a peak must reach this fraction of the heatmap's maximum",
-    "match_px": "a peak within this many cropped-frame pixels of a visible corner is a true positive",
-    "f1_px": "radius, cropped-frame pixels, of the F1 line's one-to-one peak-corner assignment: a pair "
-             "counts when strictly closer (the ViCoS benchmark uses 20 px)",
-    "threshold": "F1 line: 0 reports the best of the score thresholds 0.01..0.99 (the ViCoS benchmark's "
-                 "protocol) and the one it chose; a value in (0, 1) fixes it: a peak counts when its heatmap "
-                 "value exceeds it (absolute; targets peak at 1.0)",
-    "device": "auto (CUDA when present), cpu or cuda",
-    "precision": "auto, fp32, bf16 or fp16 (autocast; bf16 uses channels_last on CPU)",
-    "debug": "show full tracebacks",
-}
-
-CHOICES = {
-    "channels": ("dec", "depth", "conv"),
-    "depth_norm": ("max", "height", "plane"),
-    "stack_loss": ("all", "last"),
-    "device": ("auto", "cpu", "cuda"),
-    "precision": ("auto", "fp32", "bf16", "fp16"),
-}
 
 
 class ConfigError(ValueError):
@@ -170,13 +238,19 @@ class Parser(argparse.ArgumentParser):
         raise ConfigError(" ".join(str(message).split()))
 
 
+SECTION_TITLES = {"data": "data (files, samples, augmentation)", "model": "model (the network)",
+                  "train": "training", "peaks": "peaks (heatmap -> corners)", "eval": "evaluation",
+                  "run": "run (mode, checkpoint, device)"}
+
+
 def build_parser(description: str = "Corner detection of deformable fabric (stacked hourglass)"
                  ) -> argparse.ArgumentParser:
-    """Parser with one flag per :class:`Config` field."""
+    """Parser with one flag per setting, grouped by section in ``--help``."""
     p = Parser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in fields(Config):
+    groups = {s: p.add_argument_group(SECTION_TITLES[s]) for s in SECTIONS}
+    for name, (section, f) in FLAGS.items():
         default = f.default
-        kw: dict = {"default": default, "help": HELP.get(f.name, f.name)}
+        kw: dict = {"default": default, "help": f.metadata["help"]}
         if isinstance(default, bool):
             # a bare `--debug` / `--skip_bad` means True; `--flag False` still works
             kw.update(type=str2bool, metavar="BOOL", nargs="?", const=True)
@@ -186,9 +260,9 @@ def build_parser(description: str = "Corner detection of deformable fabric (stac
             kw["type"] = float
         else:
             kw["type"] = str
-        if f.name in CHOICES:
-            kw["choices"] = CHOICES[f.name]
-        p.add_argument(f"--{f.name}", **kw)
+        if f.metadata["choices"]:
+            kw["choices"] = f.metadata["choices"]
+        groups[section].add_argument(f"--{name}", **kw)
     return p
 
 
@@ -206,7 +280,7 @@ def parse_config(argv: list[str] | None = None) -> tuple[Config, set[str]]:
     for a in bare._actions:
         a.default = argparse.SUPPRESS
     given = set(vars(bare.parse_args(argv)))
-    cfg = Config(**vars(ns))
+    cfg = Config.of(**vars(ns))
     validate_config(cfg)
     return cfg, given
 
@@ -231,67 +305,69 @@ def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
     """Refuse a value the run cannot use, before any work is done: one line naming the flag.
 
     ``origin`` names where a value came from when not from the command line (e.g. a checkpoint).
-    Training-only rules (BatchNorm's 1x1 level) apply when ``cfg.train``.
+    Training-only rules (BatchNorm's 1x1 level) apply when ``cfg.run.train``.
     """
+    v = cfg.flat()
 
     def bad(k: str, what: str) -> ConfigError:
         where = f" ({origin[k]})" if origin and k in origin else ""
-        return ConfigError(f"--{k} {getattr(cfg, k)}{where}: {what}")
+        return ConfigError(f"--{k} {v[k]}{where}: {what}")
 
-    for f in fields(Config):
-        v = getattr(cfg, f.name)
+    for name, (_, f) in FLAGS.items():
         kind = type(f.default)
-        if not _has_type(v, kind):
-            raise bad(f.name, f"expected {_TYPE_WORDS[kind]}")
-        if kind is float and not math.isfinite(v):
-            raise bad(f.name, "must be a finite number")
-        if f.name in CHOICES and v not in CHOICES[f.name]:
-            raise bad(f.name, f"must be one of {', '.join(CHOICES[f.name])}")
+        if not _has_type(v[name], kind):
+            raise bad(name, f"expected {_TYPE_WORDS[kind]}")
+        if kind is float and not math.isfinite(v[name]):
+            raise bad(name, "must be a finite number")
+        choices = f.metadata["choices"]
+        if choices and v[name] not in choices:
+            raise bad(name, f"must be one of {', '.join(choices)}")
     positive_ints = {"input_size": 64, "stacks": 1, "blocks": 1, "joints": 1, "batch_size": 1, "num_epochs": 1,
                      "lr_step": 1}
     for k, low in positive_ints.items():
-        if getattr(cfg, k) < low:
+        if v[k] < low:
             extra = ": the hourglass pools the input 64 times" if k == "input_size" else ""
             raise bad(k, f"must be at least {low}{extra}")
     for k in ("workers", "max_samples", "seed"):
-        if getattr(cfg, k) < 0:
+        if v[k] < 0:
             raise bad(k, "must be 0 or more")
-    if cfg.features < 8 or cfg.features % 2:
+    if v["features"] < 8 or v["features"] % 2:
         raise bad("features", "must be an even number of at least 8 (each residual block halves it)")
     for k in ("lr", "min_distance", "match_px", "f1_px"):
-        if getattr(cfg, k) <= 0:
+        if v[k] <= 0:
             raise bad(k, "must be greater than 0")
-    if not 0 < cfg.lr_gamma <= 1:
+    if not 0 < v["lr_gamma"] <= 1:
         raise bad("lr_gamma", "must be in (0, 1]: the learning rate is multiplied by it at each step")
-    if cfg.sigma <= 0:
+    if v["sigma"] <= 0:
         raise bad("sigma", "must be greater than 0 (the std of the target gaussians: 0 makes them NaN, "
                            "a negative value all zero)")
-    in_px = cfg.sigma * cfg.input_size / CANVAS
-    if cfg.train and in_px < 0.5:  # in evaluation the targets only give the loss
-        raise bad("sigma", f"is {in_px:.3g} pixels of the {cfg.input_size}-pixel network input, under half a pixel: "
-                           f"the targets could miss the corners; use --sigma >= {0.5 * CANVAS / cfg.input_size:.3g} "
+    training, size = cfg.run.train, v["input_size"]
+    in_px = v["sigma"] * size / CANVAS
+    if training and in_px < 0.5:  # in evaluation the targets only give the loss
+        raise bad("sigma", f"is {in_px:.3g} pixels of the {size}-pixel network input, under half a pixel: "
+                           f"the targets could miss the corners; use --sigma >= {0.5 * CANVAS / size:.3g} "
                            f"or a larger --input_size")
-    if not 0 <= cfg.rotate <= 180:
+    if not 0 <= v["rotate"] <= 180:
         raise bad("rotate", "must be in [0, 180] degrees")
-    if cfg.scale_aug < 0:
+    if v["scale_aug"] < 0:
         raise bad("scale_aug", "must be 0 (off) or more")
-    if not 0 <= cfg.warp_aug < 0.5:
+    if not 0 <= v["warp_aug"] < 0.5:
         raise bad("warp_aug", "must be in [0, 0.5): at 0.5 of the size two image corners can meet")
-    if not 0 <= cfg.noise_aug <= 1:
+    if not 0 <= v["noise_aug"] <= 1:
         raise bad("noise_aug", "must be in [0, 1] (normalised depth units)")
-    if not 0 < cfg.peak_threshold <= 1:
+    if not 0 < v["peak_threshold"] <= 1:
         raise bad("peak_threshold", "must be in (0, 1]: a fraction of the heatmap's maximum")
-    if not 0 <= cfg.threshold < 1:
+    if not 0 <= v["threshold"] < 1:
         raise bad("threshold", "must be 0 (the best of 0.01..0.99) or in (0, 1)")
     try:
-        crop = CropBox.parse(cfg.crop)
+        crop = CropBox.parse(v["crop"])
     except ValueError as e:
         raise ConfigError(str(e) + (f" ({origin['crop']})" if origin and "crop" in origin else "")) from e
     if not _fits_frame(crop):
         raise bad("crop", f"does not fit in a {FRAME_SHAPE[0]}x{FRAME_SHAPE[1]} frame (top+height <= "
                           f"{FRAME_SHAPE[0]}, left+width <= {FRAME_SHAPE[1]}); 'none' keeps images as they are")
-    if cfg.train and cfg.batch_size == 1 and cfg.input_size < 128:
-        raise ConfigError(f"--input_size {cfg.input_size} with --batch_size 1"
+    if training and v["batch_size"] == 1 and size < 128:
+        raise ConfigError(f"--input_size {size} with --batch_size 1"
                           f"{' (' + origin['batch_size'] + ')' if origin and 'batch_size' in origin else ''} leaves "
                           f"the innermost hourglass level at 1x1, which BatchNorm cannot train on; use --input_size "
                           f">= 128 or --batch_size >= 2")
@@ -300,11 +376,13 @@ def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
 def flags_markdown() -> str:
     """The flag table of the README, made from the parser so it cannot drift."""
     rows = ["| flag | default | meaning |", "|---|---|---|"]
-    for a in build_parser()._actions:
-        if not a.option_strings or a.dest == "help":
+    for group in build_parser()._action_groups:
+        if group.title not in SECTION_TITLES.values():
             continue
-        choices = f" ({'/'.join(a.choices)})" if a.choices else ""
-        rows.append(f"| `{a.option_strings[0]}` | `{a.default}` | {a.help}{choices} |")
+        rows.append(f"| **{group.title}** | | |")
+        for a in group._group_actions:
+            choices = f" ({'/'.join(a.choices)})" if a.choices else ""
+            rows.append(f"| `{a.option_strings[0]}` | `{a.default}` | {a.help}{choices} |")
     return "\n".join(rows)
 
 

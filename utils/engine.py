@@ -11,15 +11,15 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from data.transforms import Letterbox
-from utils.metrics import ImageScore, find_peaks_torch, score_image, summarize
+from utils.metrics import MATCH_PX, MIN_DISTANCE, PEAK_THRESHOLD, ImageScore, find_peaks_torch, score_image, summarize
 from utils.runtime import autocast
 
 
 @dataclass
 class EvalSettings:
-    min_distance: float = 19.0
-    peak_threshold: float = 0.1
-    match_px: float = 8.0
+    min_distance: float = MIN_DISTANCE
+    peak_threshold: float = PEAK_THRESHOLD
+    match_px: float = MATCH_PX
 
 
 def heatmap_loss(outputs: list[torch.Tensor], target: torch.Tensor, stack_loss: str = "all") -> torch.Tensor:

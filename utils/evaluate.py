@@ -71,39 +71,39 @@ class Evaluator:
     def run(self, ds: CornerDataset, keep_heatmaps: bool = False, show_progress: bool = True,
             desc: str = "val") -> EvalResult:
         loader = make_loader(ds, self.cfg, shuffle=False, device=self.device)
-        return evaluate(self.model, loader, self.device, self.precision, self.cfg.stack_loss, self.ev,
+        return evaluate(self.model, loader, self.device, self.precision, self.cfg.train.stack_loss, self.ev,
                         keep_heatmaps=keep_heatmaps, show_progress=show_progress, mem_format=self.mem, desc=desc)
 
 
 def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
-    """The model of ``cfg.ckpt`` on the device and precision ``cfg`` asks for; ``cfg`` takes its settings."""
-    model, _ = load_for_inference(cfg.ckpt, cfg, given)
-    validate_config(cfg, {k: f"from {cfg.ckpt}" for k in (*MODEL_KEYS, *DATA_KEYS) if k not in given})
-    device = pick_device(cfg.device)
-    precision = resolve_precision(cfg.precision, device)
+    """The model of ``cfg.run.ckpt`` on the device and precision ``cfg`` asks for; ``cfg`` takes its settings."""
+    model, _ = load_for_inference(cfg.run.ckpt, cfg, given)
+    validate_config(cfg, {k: f"from {cfg.run.ckpt}" for k in (*MODEL_KEYS, *DATA_KEYS) if k not in given})
+    device = pick_device(cfg.run.device)
+    precision = resolve_precision(cfg.run.precision, device)
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
-    return Evaluator(cfg, model, device, precision, mem, EvalSettings(cfg.min_distance, cfg.peak_threshold,
-                                                                      cfg.match_px))
+    return Evaluator(cfg, model, device, precision, mem, EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold,
+                                                                      cfg.eval.match_px))
 
 
 def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:
-    """Evaluate ``cfg.ckpt`` on the validation split (and the training split with --val_data False)."""
-    if not cfg.ckpt:
+    """Evaluate ``cfg.run.ckpt`` on the validation split (and the training split with --val_data False)."""
+    if not cfg.run.ckpt:
         raise SystemExit("error: --train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)")
     evaluator = load_evaluator(cfg, given)
     precision = evaluator.precision
-    splits = ["val"] if cfg.val_data else ["train", "val"]
+    splits = ["val"] if cfg.eval.val_data else ["train", "val"]
     results = {}
     for split in splits:
         ds = make_dataset(cfg, split, train=False)
-        res = evaluator.run(ds, keep_heatmaps=cfg.save_imgs, show_progress=show_progress, desc=split)
+        res = evaluator.run(ds, keep_heatmaps=cfg.eval.save_imgs, show_progress=show_progress, desc=split)
         print(f"{split} ({len(ds)} images, precision {precision}):")
         print(format_report_line(res.summary))
-        f1 = f1_at(res.peaks, res.corners, cfg.threshold, cfg.f1_px)
-        print(format_f1_line(f1, cfg.f1_px))
+        f1 = f1_at(res.peaks, res.corners, cfg.eval.threshold, cfg.eval.f1_px)
+        print(format_f1_line(f1, cfg.eval.f1_px))
         results[split] = {**res.summary, **f1}
-        if cfg.save_imgs:
-            n = save_pictures(ds, res, cfg.output_dir, split)
-            print(f"wrote {n} pictures to {cfg.output_dir}")
+        if cfg.eval.save_imgs:
+            n = save_pictures(ds, res, cfg.eval.output_dir, split)
+            print(f"wrote {n} pictures to {cfg.eval.output_dir}")
     return results

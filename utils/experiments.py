@@ -15,7 +15,6 @@ import math
 import shutil
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from utils.config import Config
@@ -64,17 +63,18 @@ def run_grid(data_dir: str, out: Path, schedule: str, seed: int = 0, pretrained:
         run_dir = out / "runs" / name
         if run_dir.exists():
             shutil.rmtree(run_dir)  # a rerun replaces this run's own folder, nothing else
-        cfg = replace(Config(), data_dir=data_dir, seed=seed, ckpt_dir=str(run_dir / "checkpoints"),
-                      log_dir=str(run_dir / "tensorboard"), log_images=False, **{**sched, **settings})
-        device = pick_device(cfg.device)
-        precision = resolve_precision(cfg.precision, device)
+        cfg = Config.of(data_dir=data_dir, seed=seed, ckpt_dir=str(run_dir / "checkpoints"),
+                        log_dir=str(run_dir / "tensorboard"), log_images=False, **{**sched, **settings})
+        device = pick_device(cfg.run.device)
+        precision = resolve_precision(cfg.run.precision, device)
         print(f"== {name}: {settings} | {sched}", flush=True)
         t0 = time.time()
         result = fit(cfg, set(), keep_ckpts=1, show_progress=show_progress)
         wall = time.time() - t0
         history = result["history"]
         write_history(run_dir / "history.csv", history)
-        rows.append(result_row(name, figure, history, wall, precision, cfg.input_size, cfg.features, schedule))
+        rows.append(result_row(name, figure, history, wall, precision, cfg.data.input_size, cfg.model.features,
+                               schedule))
     return rows
 
 

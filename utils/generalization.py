@@ -272,7 +272,13 @@ def parse_loo(spec: str) -> tuple[str, Row]:
 
 def _training_meta(ckpt: dict) -> dict | None:
     """The meta.json of the dataset a checkpoint was trained on, when its folder is still there."""
-    data_dir = (ckpt.get("config") or {}).get("data_dir")
+    from utils.config import ConfigError, stored_flags
+
+    stored = ckpt.get("config")
+    try:
+        data_dir = stored_flags(stored, "checkpoint").get("data_dir") if isinstance(stored, dict) else None
+    except ConfigError:  # a foreign settings dict only loses this warning; loading it reports the key
+        return None
     if not data_dir:
         return None
     p = Path(data_dir) / "meta.json"
@@ -308,7 +314,7 @@ def load_column(label: str, path: str, device: str, precision: str, batch_size: 
     from utils.evaluate import load_evaluator
 
     ckpt = read_checkpoint(path)  # a clear CheckpointError for a missing or broken file
-    cfg = Config(train=False, ckpt=path, device=device, precision=precision, batch_size=batch_size, workers=0)
+    cfg = Config.of(train=False, ckpt=path, device=device, precision=precision, batch_size=batch_size, workers=0)
     col = Column(label, path, load_evaluator(cfg, set()), checkpoint_warnings(path, ckpt, held_out))
     return col
 

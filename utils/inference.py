@@ -24,7 +24,7 @@ import torch
 from data.format import DatasetError
 from data.preprocess import PreprocessSpec, preprocess
 from data.transforms import Letterbox
-from utils.metrics import find_peaks_torch
+from utils.metrics import MIN_DISTANCE, find_peaks_torch
 
 # OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
 XTION_INTRINSICS = (570.3422, 570.3422, 319.5, 239.5)
@@ -241,7 +241,7 @@ class CornerDetector:
     """Frame -> ranked corners. ``net`` is the test seam: any (B,C,S,S) -> (B,1,S,S) callable."""
 
     def __init__(self, spec: InputSpec, net: Network, *, threshold: float = DEFAULT_THRESHOLD,
-                 max_corners: int = 4, min_distance: float = 19.0,
+                 max_corners: int = 4, min_distance: float = MIN_DISTANCE,
                  intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = 2,
                  device: torch.device | None = None, name: str = "model"):
         self.spec, self.net = spec, net

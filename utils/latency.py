@@ -75,7 +75,7 @@ def save_report_size_checkpoint(path: str | Path, features: int = 256, input_siz
     from utils.config import Config
     from utils.setup import model_from_dict
 
-    cfg = Config(features=features, input_size=input_size)
+    cfg = Config.of(features=features, input_size=input_size)
     torch.manual_seed(0)
     model = model_from_dict(cfg.model_config())
     save_checkpoint(path, {"model_state_dict": model.state_dict(), "model_config": cfg.model_config(),

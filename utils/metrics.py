@@ -16,6 +16,11 @@ import torch
 import torch.nn.functional as F
 
 N_PRECISION = 4
+# The method's peak and scoring constants: the flags' defaults (utils/config.py) and every caller's.
+MIN_DISTANCE = 19.0  # between two peaks, cropped-frame pixels
+PEAK_THRESHOLD = 0.1  # of the heatmap's maximum
+MATCH_PX = 8.0  # the report's true-positive radius, cropped-frame pixels
+F1_PX = 20.0  # the ViCoS benchmark's assignment radius, cropped-frame pixels
 
 
 def _thin(cands: np.ndarray, values: np.ndarray, min_distance: float) -> np.ndarray:
@@ -28,7 +33,7 @@ def _thin(cands: np.ndarray, values: np.ndarray, min_distance: float) -> np.ndar
     return np.array(kept, dtype=np.int64)
 
 
-def find_peaks(heatmap: np.ndarray, min_distance: float = 19, rel_threshold: float = 0.1
+def find_peaks(heatmap: np.ndarray, min_distance: float = MIN_DISTANCE, rel_threshold: float = PEAK_THRESHOLD
                ) -> tuple[np.ndarray, np.ndarray]:
     """Peaks of one HxW heatmap: ``(P, 2)`` int (row, col) and their values, best first."""
     h = np.asarray(heatmap, dtype=np.float32)
@@ -113,7 +118,7 @@ def _block_index(b: int, device: torch.device) -> tuple[torch.Tensor, torch.Tens
     return a.repeat_interleave(b), a.repeat(b)
 
 
-def find_peaks_torch(heatmaps: torch.Tensor, min_distance: float = 19, rel_threshold: float = 0.1,
+def find_peaks_torch(heatmaps: torch.Tensor, min_distance: float = MIN_DISTANCE, rel_threshold: float = PEAK_THRESHOLD,
                      max_peaks: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Batched peaks of (B, 1, H, W) or (B, H, W) heatmaps by max-pool non-maximum suppression.
 
@@ -221,7 +226,7 @@ def _thin_per_image(key: np.ndarray, vals: np.ndarray, n_img: int, h: int, w: in
     return out
 
 
-def match_peaks(peaks: np.ndarray, corners: np.ndarray, match_px: float = 8.0) -> np.ndarray:
+def match_peaks(peaks: np.ndarray, corners: np.ndarray, match_px: float = MATCH_PX) -> np.ndarray:
     """True-positive flag of each ranked peak: within ``match_px`` of a visible corner not yet taken.
 
     Peaks are taken best first; each takes the nearest free corner in reach.
@@ -267,7 +272,7 @@ class ImageScore:
         return float(self.tp[:n].sum()) / n
 
 
-def score_image(peaks: np.ndarray, corners: np.ndarray, match_px: float = 8.0) -> ImageScore:
+def score_image(peaks: np.ndarray, corners: np.ndarray, match_px: float = MATCH_PX) -> ImageScore:
     """Score one image from its ranked peaks and its corners (same frame)."""
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     n_vis = int(np.isfinite(corners).all(axis=1).sum())
@@ -303,7 +308,7 @@ def format_report_line(summary: dict) -> str:
 F1_THRESHOLDS = tuple(round(0.01 * k, 2) for k in range(1, 100))
 
 
-def assign_one_to_one(peaks: np.ndarray, corners: np.ndarray, radius: float = 20.0) -> list[tuple[int, int]]:
+def assign_one_to_one(peaks: np.ndarray, corners: np.ndarray, radius: float = F1_PX) -> list[tuple[int, int]]:
     """Pairs (peak index, corner index) of the benchmark's one-to-one assignment, each closer than ``radius``.
 
     As the benchmark's evaluation does, the assignment maximises the sum of the inverse distances of
@@ -359,7 +364,7 @@ def _image_table(coords: np.ndarray, values: np.ndarray, corners: np.ndarray, ra
     return values, tp, n_vis
 
 
-def f1_at(peaks: list, corners: list, threshold: float = 0.0, radius: float = 20.0,
+def f1_at(peaks: list, corners: list, threshold: float = 0.0, radius: float = F1_PX,
           thresholds: tuple[float, ...] = F1_THRESHOLDS) -> dict:
     """The benchmark's F1 (percent) over a dataset: per-image precision, recall and F1 averaged over images.
 

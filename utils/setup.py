@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -14,22 +13,33 @@ from data.dataset import CornerDataset, DataConfig, collate
 from data.format import CropBox, DatasetError
 from models.hourglass import PretrainedError, StackedHourglass, build_model, load_pretrained
 from utils.checkpoint import CheckpointError, check_config, load_model_state, read_checkpoint
-from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
+from utils.config import (  # noqa: F401 (NOT_RESTORED is also read from here)
+    DATA_KEYS,
+    FLAGS,
+    MODEL_KEYS,
+    NOT_RESTORED,
+    PATH_KEYS,
+    Config,
+    check_stored_keys,
+    stored_flags,
+    validate_config,
+)
 
 
 def data_config(cfg: Config, train: bool) -> DataConfig:
+    d = cfg.data
     try:
-        crop = CropBox.parse(cfg.crop)
+        crop = CropBox.parse(d.crop)
     except ValueError as e:
         raise DatasetError(str(e)) from e
-    return DataConfig(crop=crop, input_size=cfg.input_size, sigma=cfg.sigma, channels=cfg.channels,
-                      depth=cfg.depth, augment=train and cfg.augment, rotate=cfg.rotate, seed=cfg.seed,
-                      depth_norm=cfg.depth_norm, scale_aug=cfg.scale_aug, warp_aug=cfg.warp_aug,
-                      noise_aug=cfg.noise_aug)
+    return DataConfig(crop=crop, input_size=d.input_size, sigma=d.sigma, channels=d.channels,
+                      depth=d.depth, augment=train and d.augment, rotate=d.rotate, seed=cfg.train.seed,
+                      depth_norm=d.depth_norm, scale_aug=d.scale_aug, warp_aug=d.warp_aug,
+                      noise_aug=d.noise_aug)
 
 
 def split_dir(cfg: Config, split: str) -> Path:
-    root = Path(cfg.data_dir)
+    root = Path(cfg.data.data_dir)
     if not root.is_dir():
         raise DatasetError(f"{root}: data folder not found (generate one with `bash data/get_dataset.sh` "
                            f"or pass --data_dir)")
@@ -40,16 +50,17 @@ def split_dir(cfg: Config, split: str) -> Path:
 
 
 def make_dataset(cfg: Config, split: str, train: bool) -> CornerDataset:
-    return CornerDataset(split_dir(cfg, split), data_config(cfg, train), max_samples=cfg.max_samples,
-                         skip_bad=getattr(cfg, "skip_bad", False))
+    return CornerDataset(split_dir(cfg, split), data_config(cfg, train), max_samples=cfg.data.max_samples,
+                         skip_bad=cfg.data.skip_bad)
 
 
 def make_loader(ds: CornerDataset, cfg: Config, shuffle: bool, device: torch.device,
                 generator: torch.Generator | None = None, sampler=None, train: bool = False) -> DataLoader:
     # BatchNorm cannot train on a lone sample whose innermost hourglass level is 1x1
-    lone_last = train and cfg.batch_size > 1 and len(ds) % cfg.batch_size == 1 and cfg.input_size < 128
-    return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle if sampler is None else False,
-                      sampler=sampler, num_workers=cfg.workers, collate_fn=collate,
+    bs = cfg.train.batch_size
+    lone_last = train and bs > 1 and len(ds) % bs == 1 and cfg.data.input_size < 128
+    return DataLoader(ds, batch_size=bs, shuffle=shuffle if sampler is None else False,
+                      sampler=sampler, num_workers=cfg.data.workers, collate_fn=collate,
                       pin_memory=device.type == "cuda", generator=generator,
                       persistent_workers=False, drop_last=lone_last)
 
@@ -66,8 +77,8 @@ def model_from_dict(model_config: dict) -> StackedHourglass:
 
 
 def model_from_config(cfg: Config) -> StackedHourglass:
-    if cfg.pretrained and cfg.joints != 16:
-        cfg.joints = 16
+    if cfg.model.pretrained and cfg.model.joints != 16:  # the MPII weights' head has 16 heatmaps
+        cfg.model.joints = 16
     return model_from_dict(cfg.model_config())
 
 
@@ -88,20 +99,17 @@ def apply_checkpoint_config(cfg: Config, ckpt_path: str, ckpt: dict, given: set[
     if not isinstance(stored_model, dict):
         raise CheckpointError(f"{ckpt_path}: checkpoint has no model configuration "
                               f"(not written by this project?)")
-    check_config(ckpt_path, stored_model, cfg.model_config(), given)
     stored_data = ckpt.get("data_config", {}) or {}
+    check_stored_keys(stored_model, MODEL_KEYS, "model_config", ckpt_path)
+    if isinstance(stored_data, dict):
+        check_stored_keys(stored_data, DATA_KEYS, "data_config", ckpt_path)
+    check_config(ckpt_path, stored_model, cfg.model_config(), given)
     for k in MODEL_KEYS:
         if k in stored_model:
-            setattr(cfg, k, stored_model[k])
+            cfg.set(k, stored_model[k])
     for k in DATA_KEYS:
         if k in stored_data and k not in given:
-            setattr(cfg, k, stored_data[k])
-
-
-# What one invocation decides, not the training run: never taken from a checkpoint when resuming.
-# (threshold and f1_px only shape the F1 report line, which checkpoint selection does not use.)
-NOT_RESTORED = ("ckpt", "train", "finetune", "device", "workers", "debug", "val_data", "save_imgs", "output_dir",
-                "threshold", "f1_px")
+            cfg.set(k, stored_data[k])
 
 
 def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: set[str]) -> dict[str, str]:
@@ -117,9 +125,9 @@ def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: se
         print(f"note: {ckpt_path} stores no training settings (older format); resuming with the flags given "
               f"and their defaults")
         return {}
+    stored = stored_flags(stored, ckpt_path)
     origin, differ = {}, []
-    for f in fields(Config):
-        k = f.name
+    for k, (_, f) in FLAGS.items():
         if k in NOT_RESTORED or k not in stored:
             continue
         v = stored[k]
@@ -129,17 +137,14 @@ def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: se
         if isinstance(f.default, float) and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         if k in given:
-            if not _same_setting(k, getattr(cfg, k), v):
-                differ.append(f"--{k} {getattr(cfg, k)} (checkpoint: {v})")
+            if not _same_setting(k, cfg.get(k), v):
+                differ.append(f"--{k} {cfg.get(k)} (checkpoint: {v})")
         else:
-            setattr(cfg, k, v)
+            cfg.set(k, v)
             origin[k] = f"from {ckpt_path}"
     if differ:
         print(f"note: resuming {ckpt_path} with " + ", ".join(differ) + ", as given")
     return origin
-
-
-PATH_KEYS = ("data_dir", "ckpt_dir", "log_dir", "pretrained")
 
 
 def _same_setting(k: str, a, b) -> bool:
@@ -157,12 +162,13 @@ def override_schedule(optimizer, scheduler, cfg: Config, given: set[str]) -> Non
     """
     if not {"lr", "lr_step", "lr_gamma"} & given:
         return
-    scheduler.step_size, scheduler.gamma = cfg.lr_step, cfg.lr_gamma
+    t = cfg.train
+    scheduler.step_size, scheduler.gamma = t.lr_step, t.lr_gamma
     if "lr" in given:
-        scheduler.base_lrs = [cfg.lr] * len(optimizer.param_groups)
+        scheduler.base_lrs = [t.lr] * len(optimizer.param_groups)
     for g, base in zip(optimizer.param_groups, scheduler.base_lrs):
         g["initial_lr"] = base
-        g["lr"] = base * cfg.lr_gamma ** (max(scheduler.last_epoch, 0) // cfg.lr_step)
+        g["lr"] = base * t.lr_gamma ** (max(scheduler.last_epoch, 0) // t.lr_step)
     scheduler._last_lr = [g["lr"] for g in optimizer.param_groups]
 
 

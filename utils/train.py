@@ -264,42 +264,42 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     ``stop_after`` ends the run after that many epochs of this process (for tests).
     """
     ckpt, origin = None, {}
-    if cfg.ckpt:
-        ckpt = read_checkpoint(cfg.ckpt)
-        apply_checkpoint_config(cfg, cfg.ckpt, ckpt, given)
-        if not cfg.finetune:  # resuming continues the checkpoint's run: all its training settings
-            origin = restore_training_settings(cfg, cfg.ckpt, ckpt, given)
+    if cfg.run.ckpt:
+        ckpt = read_checkpoint(cfg.run.ckpt)
+        apply_checkpoint_config(cfg, cfg.run.ckpt, ckpt, given)
+        if not cfg.train.finetune:  # resuming continues the checkpoint's run: all its training settings
+            origin = restore_training_settings(cfg, cfg.run.ckpt, ckpt, given)
     check_sizes(cfg, origin)  # after the checkpoint's settings are in: they decide the sizes
-    device = pick_device(cfg.device)
+    device = pick_device(cfg.run.device)
     # under torchrun: join the process group; only rank 0 prints, logs and writes checkpoints
     dctx, device = ddp.init_distributed(device)
     show_progress = show_progress and dctx.is_main
-    precision = resolve_precision(cfg.precision, device)
-    seed_everything(cfg.seed)
+    precision = resolve_precision(cfg.run.precision, device)
+    seed_everything(cfg.train.seed)
     train_ds = make_dataset(cfg, "train", train=True)
     val_ds = make_dataset(cfg, "val", train=False)
     model = model_from_config(cfg)
-    if cfg.pretrained and ckpt is None:
-        missing = load_pretrained_file(model, cfg.pretrained)
-        print(f"loaded MPII weights from {cfg.pretrained} ({len(missing)} tensors left at initialisation)")
+    if cfg.model.pretrained and ckpt is None:
+        missing = load_pretrained_file(model, cfg.model.pretrained)
+        print(f"loaded MPII weights from {cfg.model.pretrained} ({len(missing)} tensors left at initialisation)")
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
-    optimizer = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+    optimizer = torch.optim.RMSprop(model.parameters(), lr=cfg.train.lr)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.train.lr_step, gamma=cfg.train.lr_gamma)
     scaler = torch.amp.GradScaler("cuda") if needs_grad_scaler(precision, device) else None
     start, best, history = 0, -math.inf, []
     if ckpt is not None:
         if "model_state_dict" not in ckpt:
-            raise CheckpointError(f"{cfg.ckpt}: checkpoint has no model_state_dict")
-        load_model_state(model, cfg.ckpt, ckpt["model_state_dict"])
-        if not cfg.finetune:
+            raise CheckpointError(f"{cfg.run.ckpt}: checkpoint has no model_state_dict")
+        load_model_state(model, cfg.run.ckpt, ckpt["model_state_dict"])
+        if not cfg.train.finetune:
             try:
                 optimizer.load_state_dict(ckpt["optimizer_state_dict"])
                 scheduler.load_state_dict(ckpt["scheduler_state_dict"])
                 if scaler is not None and ckpt.get("scaler_state_dict"):
                     scaler.load_state_dict(ckpt["scaler_state_dict"])
             except (KeyError, ValueError) as e:
-                raise CheckpointError(f"{cfg.ckpt}: cannot resume the optimizer/schedule ({e}); "
+                raise CheckpointError(f"{cfg.run.ckpt}: cannot resume the optimizer/schedule ({e}); "
                                       f"use --finetune True to start from its weights only") from e
             override_schedule(optimizer, scheduler, cfg, given)
             start = int(ckpt["epoch"]) + 1
@@ -307,47 +307,48 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             history = list(ckpt.get("history", []))
             if isinstance(ckpt.get("torch_rng_state"), torch.Tensor):
                 torch.set_rng_state(ckpt["torch_rng_state"])
-            print(f"resuming from {cfg.ckpt} at epoch {start}")
-            if start >= cfg.num_epochs:
-                print(f"note: the run's last epoch (--num_epochs {cfg.num_epochs}) is done; nothing to train "
+            print(f"resuming from {cfg.run.ckpt} at epoch {start}")
+            if start >= cfg.train.num_epochs:
+                print(f"note: the run's last epoch (--num_epochs {cfg.train.num_epochs}) is done; nothing to train "
                       f"(give a larger --num_epochs to continue)")
         else:
-            print(f"fine-tuning from the weights of {cfg.ckpt} with a fresh optimizer")
-    ev = EvalSettings(cfg.min_distance, cfg.peak_threshold, cfg.match_px)
+            print(f"fine-tuning from the weights of {cfg.run.ckpt} with a fresh optimizer")
+    ev = EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px)
     # `net` trains (DDP when several processes); `model` is the bare module that is saved and evaluated
     net = ddp.wrap_model(model, dctx, device)
-    writer = CheckpointWriter(cfg.ckpt_dir, keep_ckpts)
-    if ckpt is not None and not cfg.finetune:
-        writer.adopt(cfg.ckpt, start)
-    tb = TensorBoard(cfg.log_dir, enabled=bool(cfg.log_dir) and dctx.is_main)
+    writer = CheckpointWriter(cfg.train.ckpt_dir, keep_ckpts)
+    if ckpt is not None and not cfg.train.finetune:
+        writer.adopt(cfg.run.ckpt, start)
+    tb = TensorBoard(cfg.train.log_dir, enabled=bool(cfg.train.log_dir) and dctx.is_main)
     shuffle_gen = torch.Generator()
-    dist_sampler = ddp.train_sampler(train_ds, dctx, cfg.seed)
+    dist_sampler = ddp.train_sampler(train_ds, dctx, cfg.train.seed)
     val_loader = make_loader(val_ds, cfg, shuffle=False, device=device, sampler=ddp.eval_sampler(val_ds, dctx))
     print(f"training on {len(train_ds)} samples, validating on {len(val_ds)}; device {device}, "
-          f"precision {precision}, input {cfg.input_size}px, channels {cfg.channels}")
+          f"precision {precision}, input {cfg.data.input_size}px, channels {cfg.data.channels}")
     done = 0
     try:
-        for epoch in range(start, cfg.num_epochs):
+        for epoch in range(start, cfg.train.num_epochs):
             t0 = time.time()
             train_ds.set_epoch(epoch)
-            shuffle_gen.manual_seed(cfg.seed * 1_000_003 + epoch)
+            shuffle_gen.manual_seed(cfg.train.seed * 1_000_003 + epoch)
             if dist_sampler is not None:
                 dist_sampler.set_epoch(epoch)
             loader = make_loader(train_ds, cfg, shuffle=True, device=device, generator=shuffle_gen,
                                  sampler=dist_sampler, train=True)
-            tm = train_one_epoch(net, loader, optimizer, device, precision, cfg.stack_loss, ev, epoch,
+            tm = train_one_epoch(net, loader, optimizer, device, precision, cfg.train.stack_loss, ev, epoch,
                                  scaler=scaler, mem_format=mem, show_progress=show_progress,
                                  keep_scores=dctx.enabled)
             tm = ddp.reduce_summary(tm, tm.pop("scores", []), dctx)
             scheduler.step()
-            vres = evaluate(model, val_loader, device, precision, cfg.stack_loss, ev,
+            vres = evaluate(model, val_loader, device, precision, cfg.train.stack_loss, ev,
                             show_progress=show_progress, mem_format=mem, desc="val")
             vm = vres.summary = ddp.reduce_summary(vres.summary, vres.scores, dctx)
             if dctx.enabled:  # every process's validation images, for the F1 line
                 vres.peaks, vres.corners = ddp.gather_list(vres.peaks, dctx), ddp.gather_list(vres.corners, dctx)
             print(train_log_lines(epoch, tm))
             print(format_report_line(vm))
-            print(format_f1_line(f1_at(vres.peaks, vres.corners, cfg.threshold, cfg.f1_px), cfg.f1_px))
+            ev_cfg = cfg.eval
+            print(format_f1_line(f1_at(vres.peaks, vres.corners, ev_cfg.threshold, ev_cfg.f1_px), ev_cfg.f1_px))
             score = best_score(vm)
             row = {"epoch": epoch, "train_loss": tm["loss"], "val_loss": vm["loss"], "lr": scheduler.get_last_lr()[0],
                    "seconds": time.time() - t0, **{f"train_{k}": tm[k] for k in ("recall", "precision1",
@@ -359,7 +360,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             tb.scalars("train", tm, epoch)
             tb.scalars("val", vm, epoch)
             tb.histograms(model, epoch)
-            if cfg.log_images and len(val_ds):
+            if cfg.train.log_images and len(val_ds):
                 _log_example(tb, model, val_ds, device, precision, mem, epoch)
             tb.flush()
             improved = score > best
@@ -369,14 +370,14 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             if improved and dctx.is_main:
                 print(f"saved {path} and best_ckpt/model.pth (val score {score:.3f})")
             if tb.error is not None:  # stop rather than train on without logs; this epoch is saved
-                raise OSError(f"TensorBoard logging to {cfg.log_dir} failed at epoch {epoch} ({tb.error}); "
+                raise OSError(f"TensorBoard logging to {cfg.train.log_dir} failed at epoch {epoch} ({tb.error}); "
                               f"stopped after saving {path}; resume with --ckpt {path}")
             done += 1
             if stop_after is not None and done >= stop_after:
                 break
     except KeyboardInterrupt:
         if dctx.is_main:
-            writer.save_on_interrupt(cfg.ckpt)
+            writer.save_on_interrupt(cfg.run.ckpt)
         raise
     finally:
         tb.close()

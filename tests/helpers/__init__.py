@@ -1,0 +1,1 @@
+"""Builders the tests share: tiny checkpoints, bags, scenes, file headers, the CLI environment."""
