@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from data.format import DatasetError
+from data.files.format import DatasetError
 from utils.checkpoint import CheckpointError
 from utils.config import ConfigError, parse_config
 
@@ -19,11 +19,11 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         if cfg.run.train:
-            from utils.train import fit
+            from utils.training.train import fit
 
             fit(cfg, given)
         else:
-            from utils.evaluate import run_evaluation
+            from utils.training.evaluate import run_evaluation
 
             run_evaluation(cfg, given)
     except (DatasetError, CheckpointError, FloatingPointError, RuntimeError, OSError, ValueError) as e:

@@ -4,7 +4,7 @@
 ``ros`` or ``camera:N``. Each frame gives one JSON line (stdout or ``--jsonl FILE``); the
 picture goes to a window when a display exists, or to ``--video FILE.mp4`` / ``--frames DIR``.
 With ``--source ros --publish`` the detections are also published as ROS messages (the
-node of utils/ros_node.py). The crop, input size and channels come from the checkpoint.
+node of utils/live/ros_node.py). The crop, input size and channels come from the checkpoint.
 SIGINT and SIGTERM end the run after the current frame, with the summary line.
 See docs/realtime.md.
 """
@@ -24,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from data.format import DatasetError
+from data.files.format import DatasetError
 from utils.checkpoint import CheckpointError
 from utils.config import Parser
-from utils.inference import (
+from utils.heatmaps.peaks import MIN_DISTANCE
+from utils.live.inference import (
     DEFAULT_THRESHOLD,
     XTION_INTRINSICS,
     CornerDetector,
@@ -36,7 +37,6 @@ from utils.inference import (
     detection_record,
     parse_intrinsics,
 )
-from utils.metrics import MIN_DISTANCE
 from utils.optional import MissingPackageError
 
 EXIT_BAD_INPUT = 2
@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="window with the picture (auto: when a display exists); q quits")
     ap.add_argument("--compare", default=None, help="second checkpoint, overlaid in green (first in red)")
     ap.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="inference engine")
-    ap.add_argument("--onnx", default=None, help="ONNX model for --backend onnx (python -m utils.export)")
+    ap.add_argument("--onnx", default=None, help="ONNX model for --backend onnx (python -m utils.live.export)")
     ap.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                     help="torch backend: bf16 autocast + channels_last on CPUs with native bf16; fp16/bf16 on CUDA")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
@@ -260,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, stop: StopSignal) -> int:
-    from utils.sources import open_source
+    from utils.live.sources import open_source
 
     intr = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     check_args(args)
@@ -296,7 +296,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
             print(LatencyLog().summary(0.0) + "; " + src.summary(), file=sys.stdout if args.jsonl else sys.stderr)
             return 128 + (stop.signum or signal.SIGINT)
         if args.publish:
-            from utils.ros_node import DetectionPublisher
+            from utils.live.ros_node import DetectionPublisher
 
             publisher = DetectionPublisher(client, {"poses": args.poses_topic, "json": args.json_topic,
                                                     "markers": args.markers_topic, "image": args.image_topic},
@@ -353,7 +353,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from utils.ros_client import strip_ros_args
+    from data.capture.ros_client import strip_ros_args
 
     full = sys.argv if argv is None else ["realtime.py", *argv]
     # roslaunch and ros2 launch append remappings and --ros-args: those are for the ROS client, not for argparse

@@ -124,7 +124,7 @@ class StackedHourglass(nn.Module):
 
 def build_model(cfg: dict, in_channels: int) -> StackedHourglass:
     """Model from a configuration dict (keys of ``utils.config.MODEL_KEYS``) and its input channel count
-    (``data.channels.input_channels`` of the channel mode; ``utils.setup.model_from_dict`` does both)."""
+    (``data.samples.channels.input_channels`` of the channel mode; ``utils.builders.model_from_dict`` does both)."""
     return StackedHourglass(in_channels=int(in_channels), stacks=int(cfg["stacks"]), blocks=int(cfg["blocks"]),
                             features=int(cfg["features"]), joints=int(cfg.get("joints", 1)),
                             lift_conv=cfg.get("depth", True) and cfg["channels"] == "conv")
@@ -176,7 +176,7 @@ def map_bearpaw_key(key: str, depth: int = 4) -> str | None:
 
 
 class PretrainedError(ValueError):
-    """Pretrained weights that do not fit the model (``utils.setup`` reports it as a CheckpointError)."""
+    """Pretrained weights that do not fit the model (``utils.builders`` reports it as a CheckpointError)."""
 
 
 def load_pretrained(model: StackedHourglass, ckpt: dict, path: str = "pretrained checkpoint") -> list[str]:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from data.tiny import write_dataset
+from data.synthetic.tiny import write_dataset
 from tests.helpers.checkpoints import tiny_checkpoint
 
 # CUDA joins when this machine has it, so a GPU machine checks the same code paths on both
@@ -24,7 +24,7 @@ def device(request) -> torch.device:
 @pytest.fixture
 def tiny_dataset(tmp_path) -> Callable[..., Path]:
     """``tiny_dataset(n_train, n_val, seed=...)``: a fresh folder holding train_dataset/ and val_dataset/ of
-    towel-like samples in the report's layout (``data.tiny.write_dataset``'s arguments)."""
+    towel-like samples in the report's layout (``data.synthetic.tiny.write_dataset``'s arguments)."""
     made = []
 
     def make(*args, **kwargs) -> Path:

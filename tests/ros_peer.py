@@ -14,8 +14,8 @@ import sys
 import threading
 import time
 
-from utils.ros_client import connect, ros_flavour, stamp_seconds
-from utils.ros_replay import CameraPublisher, load_folder
+from data.capture.ros_client import connect, ros_flavour, stamp_seconds
+from utils.live.ros_replay import CameraPublisher, load_folder
 
 
 class Recorder:

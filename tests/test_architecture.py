@@ -1,4 +1,5 @@
-"""The import graph: no circles, no upward arrows (models <- data <- utils), product code never imports tests/.
+"""The import graph: no circles, no upward or sideways arrows between the folders of the data flow
+(models <- data/files <- data/samples <- ... <- utils/tools <- main), product code never imports tests/.
 
 Every project module's imports are read with ``ast``, function-level imports included, so a lazy
 import inside a function counts as much as one at the top of the file.
@@ -13,6 +14,24 @@ from tests.helpers.cli import ROOT
 
 PACKAGES = ("models", "data", "utils", "tests")
 TOP_LEVEL = ("main", "realtime")
+# The layers, lowest first: a module imports only from its own folder (group) and from lower layers. Groups
+# in one layer are siblings that never import each other. A folder or root module missing here fails the test.
+LAYERS = (
+    ("models",),
+    ("data", "data.files"),
+    ("data.samples",),
+    ("data.synthetic",),
+    ("data.capture", "data.interop"),
+    ("utils", "utils.optional", "utils.runtime", "utils.checkpoint"),
+    ("utils.heatmaps",),
+    ("utils.metrics",),
+    ("utils.config",),
+    ("utils.builders", "utils.visualize"),
+    ("utils.training", "utils.live"),
+    ("utils.tools",),
+    ("main", "realtime", "utils.ros_launch"),  # entry points (the ROS launch file starts realtime.py)
+)
+RANK = {g: i for i, layer in enumerate(LAYERS) for g in layer}
 
 
 def _module_name(path: Path) -> str:
@@ -112,10 +131,18 @@ def _top(m: str) -> str:
     return m.split(".")[0]
 
 
+def group_of(m: str) -> str:
+    """The folder (``data.samples``) or root module (``utils.config``) a module belongs to; ``models`` is one."""
+    parts = m.split(".")
+    if parts[0] == "models":
+        return "models"
+    return ".".join(parts[:2])
+
+
 def test_graph_is_read():
     g = import_graph()
-    assert "data.dataset" in g and "models.hourglass" in g and "utils.inference" in g
-    assert "data.format" in g["data.dataset"]  # a module-level import is seen
+    assert "data.samples.dataset" in g and "models.hourglass" in g and "utils.live.inference" in g
+    assert "data.files.format" in g["data.samples.dataset"]  # a module-level import is seen
 
 
 def test_no_import_circles():
@@ -133,6 +160,26 @@ def test_data_does_not_import_utils():
     assert {m: v for m, v in bad.items() if v} == {}
 
 
+def test_every_product_module_has_a_layer():
+    assert sorted({group_of(m) for m in import_graph() if _top(m) != "tests"} - set(RANK)) == []
+
+
+def test_imports_run_down_the_layers_only():
+    bad = sorted(f"{m} -> {x}" for m, t in import_graph().items() if _top(m) != "tests" for x in t
+                 if group_of(x) != group_of(m) and RANK.get(group_of(x), -1) >= RANK.get(group_of(m), -1))
+    assert bad == []
+
+
+def test_layer_rule_sees_upward_and_sideways_arrows():
+    def arrows(a: str, b: str) -> bool:
+        return group_of(a) != group_of(b) and RANK[group_of(b)] >= RANK[group_of(a)]
+
+    assert arrows("data.samples.dataset", "utils.heatmaps.peaks")  # upward
+    assert arrows("utils.live.inference", "utils.training.engine")  # sideways: siblings
+    assert not arrows("utils.tools.soak", "utils.training.train")  # downward
+    assert not arrows("data.synthetic.generate", "data.synthetic.render")  # inside one folder
+
+
 def test_product_code_does_not_import_tests():
     bad = {m: sorted(x for x in t if _top(x) == "tests") for m, t in import_graph().items() if _top(m) != "tests"}
     assert {m: v for m, v in bad.items() if v} == {}
@@ -142,6 +189,6 @@ def test_cycle_finder_and_lazy_imports(tmp_path):
     assert find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert find_cycles({"a": {"b"}, "b": set()}) == []
     src = tmp_path / "m.py"
-    src.write_text("def f():\n    from data.format import CANVAS\n    import utils.config\n")
+    src.write_text("def f():\n    from data.files.format import CANVAS\n    import utils.config\n")
     mods = project_modules()
-    assert imports_of(src, "x.m", mods) == {"data.format", "utils.config"}
+    assert imports_of(src, "x.m", mods) == {"data.files.format", "utils.config"}

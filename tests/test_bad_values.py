@@ -12,7 +12,7 @@ import sys
 import pytest
 
 import main as cli
-from data.tiny import write_dataset
+from data.synthetic.tiny import write_dataset
 from tests.helpers.cli import ROOT
 
 BAD = [  # (flags, what the one line must contain)

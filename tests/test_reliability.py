@@ -16,8 +16,8 @@ import tifffile
 import torch
 
 import main as cli
-from data.format import CROP_SHAPE, atomic_write_bytes, format_corners_csv
-from data.tiny import make_sample, write_dataset
+from data.files.format import CROP_SHAPE, atomic_write_bytes, format_corners_csv
+from data.synthetic.tiny import make_sample, write_dataset
 from tests.helpers.cli import ENV, ROOT, TINY
 from utils.checkpoint import CheckpointError, read_checkpoint
 from utils.config import parse_config
@@ -128,7 +128,7 @@ def test_cli_skip_bad_warns_and_counts(broken_data, tmp_path):
 
 def test_cli_debug_shows_traceback(broken_data, tmp_path):
     args = ["--data_dir", str(broken_data), "--num_epochs", "1", "--ckpt_dir", str(tmp_path), *TINY]
-    from data.format import DatasetError
+    from data.files.format import DatasetError
 
     with pytest.raises(DatasetError):
         cli.main([*args, "--debug"])
@@ -148,7 +148,7 @@ def good_ckpt(tmp_path_factory) -> tuple[Path, Path]:
     """A real checkpoint of a tiny run (1 epoch) and its data folder."""
     root = tmp_path_factory.mktemp("good")
     data = write_dataset(root / "d", n_train=2, n_val=1, seed=3)
-    from utils.train import fit
+    from utils.training.train import fit
 
     cfg, given = parse_config(["--data_dir", str(data), "--num_epochs", "1", "--ckpt_dir", str(root / "ck"),
                                "--stacks", "1", *TINY])
@@ -195,7 +195,7 @@ def test_bad_checkpoint_is_named(tmp_path, good_ckpt, kind, capsys):
 
 
 def test_config_mismatch_names_the_setting(good_ckpt):
-    from utils.setup import load_for_inference
+    from utils.builders import load_for_inference
 
     cfg, given = parse_config(["--train", "False", "--ckpt", str(good_ckpt[0]), "--features", "32"])
     with pytest.raises(CheckpointError, match=r"--features 16.*--features 32"):
@@ -220,7 +220,7 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
 
 
 def _tiny_fit(tmp_path: Path, data: Path, extra: list[str]):
-    from utils.train import fit
+    from utils.training.train import fit
 
     cfg, given = parse_config(["--data_dir", str(data), "--num_epochs", "3", "--ckpt_dir", str(tmp_path / "ck"),
                                "--stacks", "1", *TINY, *extra])
@@ -255,7 +255,7 @@ def test_checkpoint_disk_full_stops_clearly(tmp_path, good_ckpt, monkeypatch, hi
     is byte for byte what it was, and no partial or temporary file is left."""
     import builtins
 
-    import utils.train as train
+    import utils.training.train as train
 
     ck = tmp_path / "ck"
     scores = iter(range(100))
@@ -289,7 +289,7 @@ def test_checkpoint_disk_full_stops_clearly(tmp_path, good_ckpt, monkeypatch, hi
 def test_tensorboard_folder_removed_stops_with_checkpoint(tmp_path, good_ckpt, monkeypatch):
     import shutil
 
-    import utils.train as train
+    import utils.training.train as train
 
     real = train.train_one_epoch
     logs = tmp_path / "logs"

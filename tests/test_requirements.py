@@ -17,7 +17,8 @@ from packaging.version import Version
 from tests.helpers.cli import ROOT
 
 LOCAL = {"data", "utils", "models", "tests", "main", "realtime", "docs"}
-# ROS's Python packages come from the system's ROS install (apt, .ci/run), not from pip; utils/ros_client.py finds them
+# ROS's Python packages come from the system's ROS install (apt, .ci/run), not from pip; data/capture/ros_client.py
+# finds them
 # (ROS 1 and ROS 2 client libraries, message packages, and ROS 2's launch for utils/ros_launch/)
 SYSTEM_ONLY = {"rospy", "rosgraph", "rclpy", "launch", "builtin_interfaces", "sensor_msgs", "std_msgs",
                "geometry_msgs", "visualization_msgs"}
@@ -139,7 +140,7 @@ def test_installed_versions_are_the_locked_ones():
 
 # --- a missing optional package: one line, no traceback ------------------------------------
 def test_export_without_onnx_is_one_line(monkeypatch, capsys, tmp_path):
-    from utils import export
+    from utils.live import export
 
     monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx now fails as if it were not installed
     assert export.main(["--ckpt", str(tmp_path / "m.pth"), "--out", str(tmp_path / "m.onnx")]) == 2
@@ -149,7 +150,7 @@ def test_export_without_onnx_is_one_line(monkeypatch, capsys, tmp_path):
 
 
 def test_export_without_onnxruntime_is_one_line(monkeypatch, capsys, tmp_path):
-    from utils import export
+    from utils.live import export
 
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
     assert export.main(["--ckpt", str(tmp_path / "m.pth"), "--out", str(tmp_path / "m.onnx")]) == 2
@@ -158,7 +159,7 @@ def test_export_without_onnxruntime_is_one_line(monkeypatch, capsys, tmp_path):
 
 
 def test_onnx_backend_without_onnxruntime_is_one_line(monkeypatch, tmp_path):
-    from utils.inference import onnx_network
+    from utils.live.inference import onnx_network
     from utils.optional import MissingPackageError
 
     monkeypatch.setitem(sys.modules, "onnxruntime", None)

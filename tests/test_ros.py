@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data.format import CROP_SHAPE, FRAME_SHAPE, read_raw_array, read_rgb
-from data.tiny import write_dataset
+from data.capture.ros_client import strip_ros_args
+from data.files.format import CROP_SHAPE, FRAME_SHAPE, read_raw_array, read_rgb
+from data.synthetic.tiny import write_dataset
 from tests.helpers.checkpoints import tiny_checkpoint
-from utils.ros_client import strip_ros_args
-from utils.ros_node import FrameSlot, info_topic_for
+from utils.live.ros_node import FrameSlot, info_topic_for
 
 ROOT = Path(__file__).resolve().parents[1]
 INTR = (525.0, 523.0, 318.0, 242.0)  # not the Xtion defaults: the node must take them from camera_info
@@ -46,7 +46,7 @@ def _ros1_missing() -> str | None:
     if shutil.which("roscore") is None:
         return ("ROS 1 not installed: no roscore on PATH (as root: apt-get install ros-core python3-rospy "
                 "python3-sensor-msgs python3-geometry-msgs python3-visualization-msgs)")
-    code = ("from utils.ros_client import ros_flavour; f = ros_flavour(); assert f == 'rospy', f; "
+    code = ("from data.capture.ros_client import ros_flavour; f = ros_flavour(); assert f == 'rospy', f; "
             "import rospy, sensor_msgs.msg, geometry_msgs.msg, std_msgs.msg, visualization_msgs.msg")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     if r.returncode:
@@ -585,8 +585,8 @@ def _fake_ros2(monkeypatch) -> dict:
 def test_rclpy_path_subscribes_decodes_and_publishes(monkeypatch):
     import array
 
-    from utils.inference import Corner
-    from utils.ros_node import DetectionPublisher, RosSource
+    from utils.live.inference import Corner
+    from utils.live.ros_node import DetectionPublisher, RosSource
 
     rec = _fake_ros2(monkeypatch)
     logs: list[str] = []

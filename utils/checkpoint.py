@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from data.format import atomic_write_bytes
+from data.files.format import atomic_write_bytes
 
 FORMAT_VERSION = 1
 

@@ -15,9 +15,11 @@ import math
 import os
 from dataclasses import asdict, dataclass, field, fields
 
-from data.format import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
-from data.targets import SIGMA
-from utils.metrics import F1_PX, MATCH_PX, MIN_DISTANCE, PEAK_THRESHOLD
+from data.files.format import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
+from data.samples.targets import SIGMA
+from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD
+from utils.metrics.f1 import F1_PX
+from utils.metrics.report import MATCH_PX
 
 
 def opt(default, help: str, choices: tuple[str, ...] = (), stored: tuple[str, ...] = (),

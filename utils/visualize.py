@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from data.transforms import Letterbox
+from data.samples.transforms import Letterbox
 
 PEAK_COLORS = ((255, 0, 0), (0, 255, 0), (255, 255, 0), (0, 128, 255))  # rank 1..4, RGB
 

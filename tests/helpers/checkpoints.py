@@ -6,9 +6,9 @@ from pathlib import Path
 
 import torch
 
+from utils.builders import model_from_dict
 from utils.checkpoint import save_checkpoint
 from utils.config import Config
-from utils.setup import model_from_dict
 
 
 def tiny_checkpoint(path: Path, channels: str = "dec", seed: int = 0) -> Path:

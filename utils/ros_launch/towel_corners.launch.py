@@ -4,7 +4,7 @@
 
 The ROS 2 openni2_camera driver (``ros2 launch openni2_camera camera_only.launch.py``, with
 ``depth_registration: true``) publishes the registered depth on ``/camera/depth/image_raw`` and its
-``camera_info`` beside it. realtime.py takes the same path through rclpy as through rospy (utils/ros_client.py);
+``camera_info`` beside it. realtime.py takes the same path through rclpy as through rospy (data/capture/ros_client.py);
 this project's CI has no ROS 2, so this file and that path are untested there.
 """
 

@@ -1,0 +1,226 @@
+"""Samples of a dataset split: files -> (input channels, target heatmap, corners).
+
+Randomness comes from a generator seeded by (seed, epoch, index), so a sample's
+augmentation does not depend on the number of workers or on resuming.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from data.files.format import (  # noqa: F401 (the sample files' names and listing are also read from here)
+    CANVAS,
+    DEPTH_NAMES,
+    RGB_NAMES,
+    CropBox,
+    DatasetError,
+    SampleFiles,
+    list_samples,
+    natural_key,
+    read_corners_csv,
+    read_depth,
+    read_rgb,
+)
+from data.samples import transforms as T
+from data.samples.preprocess import (  # noqa: F401 (the normalisation's names are also read from here)
+    DEPTH_NORMS,
+    HEIGHT_RANGE_M,
+    PreprocessSpec,
+    crop_and_normalise,
+    normalise_depth,
+    preprocess,
+    table_plane,
+    table_plane_inverse,
+)
+from data.samples.targets import SIGMA, gaussian_heatmap
+
+
+@dataclass
+class DataConfig:
+    crop: CropBox | None
+    input_size: int = CANVAS
+    sigma: float = SIGMA
+    channels: str = "dec"
+    depth: bool = True
+    augment: bool = False
+    rotate: float = 0.0
+    seed: int = 0
+    depth_norm: str = "max"
+    scale_aug: float = 0.0
+    warp_aug: float = 0.0
+    noise_aug: float = 0.0
+
+    @property
+    def spec(self) -> PreprocessSpec:
+        """The preprocessing part (what a checkpoint stores and the live detector applies)."""
+        return PreprocessSpec(crop=self.crop, input_size=self.input_size, channels=self.channels,
+                              depth=self.depth, depth_norm=self.depth_norm)
+
+
+def augment(image: np.ndarray, corners: np.ndarray, rng: np.random.Generator, rotate_deg: float,
+            scale: float = 0.0, warp: float = 0.0, noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The report's training augmentation (flip, 80% crop rescaled, optional rotation), then the wide ones.
+
+    ``scale`` > 0 zooms by a log-uniform factor in [1/(1+scale), 1+scale] about a random point, ``warp`` > 0
+    moves the image's corners by up to that fraction of its size (a small perspective change: another
+    camera tilt), both in one homography with the corners moved along; ``noise`` > 0 adds depth noise of
+    up to that standard deviation (normalised units), random holes and a slight blur: another sensor.
+    The draws happen only for the steps that are on, so the report's recipe draws what it always drew.
+    """
+    if rng.random() < 0.5:
+        image, corners = T.hflip(image, corners)
+    if rng.random() < 0.5:
+        h, w = image.shape[:2]
+        ch, cw = int(round(0.8 * h)), int(round(0.8 * w))
+        top, left = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        image, corners = T.crop_rescale(image, corners, top, left, ch, cw)
+    if rotate_deg > 0:
+        image, corners = T.rotate(image, corners, float(rng.uniform(-rotate_deg, rotate_deg)))
+    if scale > 0 or warp > 0:
+        h, w = image.shape[:2]
+        zoom = float(np.exp(rng.uniform(-np.log1p(scale), np.log1p(scale)))) if scale > 0 else 1.0
+        centre = np.array([rng.uniform(0.3, 0.7) * (w - 1), rng.uniform(0.3, 0.7) * (h - 1)])
+        src = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+        dst = (src - centre) * zoom + centre
+        if warp > 0:
+            dst = dst + rng.uniform(-warp, warp, (4, 2)) * np.array([w, h])
+        image, corners = T.homography(image, corners, src, dst)
+    if noise > 0:
+        image = _sensor_noise(image, rng, noise)
+    return image, corners
+
+
+def _sensor_noise(image: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """Blur (sometimes), Gaussian noise on the valid readings and a few holes, on a normalised depth image."""
+    img = image.astype(np.float32, copy=True)
+    valid = img > 0
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.3, 1.2)))
+    sigma = float(rng.uniform(0, noise))
+    img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(sigma)
+    holes = np.zeros(img.shape[:2], np.uint8)
+    for _ in range(int(rng.poisson(3))):
+        r, c = int(rng.integers(0, img.shape[0])), int(rng.integers(0, img.shape[1]))
+        cv2.circle(holes, (c, r), int(rng.integers(1, 7)), 1, -1)
+    drop = holes.astype(bool) | ~valid
+    if img.ndim == 3:
+        drop = drop[..., None] & np.ones(img.shape, bool)
+    img[drop] = 0.0
+    return np.clip(img, 0.0, 1.0)
+
+
+class CornerDataset(Dataset):
+    """One split folder in the report's layout."""
+
+    def __init__(self, split_dir: str | os.PathLike, cfg: DataConfig, max_samples: int = 0,
+                 skip_bad: bool = False):
+        self.split_dir = Path(split_dir)
+        self.cfg = cfg
+        self.files = list_samples(split_dir)
+        if max_samples:
+            self.files = self.files[:max_samples]
+        self.epoch = 0
+        self.skip_bad = skip_bad
+        self.skipped: list[tuple[SampleFiles, str]] = []
+        if skip_bad:
+            self._drop_bad()
+        else:
+            for f in self.files:
+                self._check_present(f)
+
+    def _check_present(self, f: SampleFiles) -> None:
+        if self.cfg.depth and f.depth is None:
+            raise DatasetError(f"{f.csv}: no depth file for this sample (looked for {f.name}.tif/.npy)")
+        if not self.cfg.depth and f.rgb is None:
+            raise DatasetError(f"{f.csv}: no RGB file for this sample (looked for {f.name}.png)")
+
+    def _drop_bad(self) -> None:
+        """Read every sample once; drop the broken ones with one warning line each, then say how many."""
+        good = []
+        for f in self.files:
+            try:
+                self._check_present(f)
+                # Fully decoded, not just the headers: a truncated file must fail here, not hours later.
+                self._load_files(f)
+            except DatasetError as e:
+                self.skipped.append((f, str(e)))
+                print(f"warning: skipping sample {f.name}: {e}", file=sys.stderr)
+                continue
+            good.append(f)
+        if self.skipped:
+            print(f"skipped {len(self.skipped)} bad sample(s) of {len(self.files)} in {self.split_dir}; "
+                  f"using {len(good)}", file=sys.stderr)
+        if not good:
+            raise DatasetError(f"{self.split_dir}: all {len(self.files)} samples are broken (see warnings above)")
+        self.files = good
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def load(self, idx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Raw cropped sample: image (depth in [0,1] HxW, or RGB HxWx3 in [0,1]), corners, RGB uint8."""
+        return self._load_files(self.files[idx])
+
+    def _read_files(self, f: SampleFiles) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+        """The sample's cropped depth (metres; None in RGB mode), RGB (RGB mode only) and corners."""
+        depth = read_depth(f.depth, self.cfg.crop) if self.cfg.depth else None
+        rgb = None if self.cfg.depth else read_rgb(f.rgb, self.cfg.crop)
+        _, corners = read_corners_csv(f.csv, shape=(depth if depth is not None else rgb).shape[:2])
+        return depth, rgb, corners
+
+    def _load_files(self, f: SampleFiles) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        depth, rgb, corners = self._read_files(f)
+        return crop_and_normalise(depth, self.cfg.spec, rgb).image, corners, rgb
+
+    def preprocessed(self, idx: int):
+        """Sample ``idx`` through :func:`data.samples.preprocess.preprocess` without augmentation (for pictures)."""
+        depth, rgb, corners = self._read_files(self.files[idx])
+        return preprocess(depth, self.cfg.spec, rgb=rgb, corners=corners)
+
+    def __getitem__(self, idx: int) -> dict:
+        cfg = self.cfg
+        depth, rgb, corners = self._read_files(self.files[idx])
+        aug = None
+        if cfg.augment:
+            rng = np.random.default_rng([cfg.seed, self.epoch, idx])
+
+            def aug(image: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                return augment(image, corners, rng, cfg.rotate, cfg.scale_aug, cfg.warp_aug, cfg.noise_aug)
+
+        p = preprocess(depth, cfg.spec, rgb=rgb, corners=corners, augment=aug)
+        geom, corners = p.geom, p.corners
+        target = gaussian_heatmap(geom.to_input(corners), (geom.size, geom.size), cfg.sigma * geom.scale)
+        return {
+            "image": p.x,
+            "target": torch.from_numpy(target)[None],
+            "corners": torch.from_numpy(corners.astype(np.float32)),
+            "geom": torch.from_numpy(geom.as_array()),
+            "index": idx,
+        }
+
+
+def collate(batch: list[dict]) -> dict:
+    """Stack a batch; corner lists are padded with NaN rows to the longest."""
+    k = max(b["corners"].shape[0] for b in batch)
+    corners = torch.full((len(batch), k, 2), float("nan"))
+    for i, b in enumerate(batch):
+        corners[i, : b["corners"].shape[0]] = b["corners"]
+    return {
+        "image": torch.stack([b["image"] for b in batch]),
+        "target": torch.stack([b["target"] for b in batch]),
+        "corners": corners,
+        "geom": torch.stack([b["geom"] for b in batch]),
+        "index": torch.tensor([b["index"] for b in batch]),
+    }
+

@@ -1,0 +1,136 @@
+"""Resuming with --ckpt alone continues the checkpoint's run with every training setting it used.
+
+Settings given again win (one line says which differ); sizes are checked after the checkpoint's settings
+are in; abbreviated flags are refused.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+import main as cli
+from data.synthetic.tiny import write_dataset
+from utils.builders import NOT_RESTORED, restore_training_settings
+from utils.checkpoint import read_checkpoint
+from utils.config import ConfigError, parse_config, stored_flags
+from utils.training.train import fit
+
+
+def _train_args(data: Path, ck: Path) -> list[str]:
+    """A tiny run whose every training setting differs from its default."""
+    return ["--data_dir", str(data), "--ckpt_dir", str(ck), "--log_dir", "", "--log_images", "False",
+            "--features", "16", "--stacks", "1", "--input_size", "64", "--precision", "fp32",
+            "--batch_size", "2", "--stack_loss", "last", "--max_samples", "3", "--num_epochs", "2",
+            "--lr", "0.002", "--lr_step", "1", "--lr_gamma", "0.5", "--sigma", "9", "--rotate", "15",
+            "--seed", "5", "--min_distance", "15", "--match_px", "6", "--peak_threshold", "0.2",
+            "--depth_norm", "height"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """``full``: 2 epochs uninterrupted; ``part``: the same run stopped after epoch 0."""
+    root = tmp_path_factory.mktemp("resume")
+    data = write_dataset(root / "data", 4, 4, seed=21)
+    for name, stop in (("full", None), ("part", 1)):
+        cfg, given = parse_config(_train_args(data, root / name))
+        fit(cfg, given, show_progress=False, stop_after=stop)
+    assert not (root / "part" / "hg_ckpt_1.pth").exists()
+    return root, data
+
+
+def _copy(root: Path, name: str) -> Path:
+    dst = root / name
+    shutil.copytree(root / "part", dst)
+    return dst
+
+
+def _config_and_weights(path: Path) -> tuple[dict, dict]:
+    ck = read_checkpoint(path)
+    return stored_flags(ck["config"], path), ck["model_state_dict"]
+
+
+def test_resume_with_ckpt_alone_restores_every_training_setting(runs, capsys, monkeypatch, tmp_path):
+    root, data = runs
+    ck = _copy(root, "alone")
+    monkeypatch.chdir(tmp_path)  # nothing may come from the working folder's defaults (data/, checkpoints/)
+    capsys.readouterr()
+    assert cli.main(["--ckpt", str(ck / "hg_ckpt_0.pth")]) == 0
+    out = capsys.readouterr().out
+    assert "training on 3 samples, validating on 3" in out  # --max_samples 3
+    assert "input 64px" in out and "note: resuming" not in out
+    want, w_full = _config_and_weights(root / "full" / "hg_ckpt_1.pth")
+    got, w_res = _config_and_weights(ck / "hg_ckpt_1.pth")
+    for k, v in want.items():
+        if k not in NOT_RESTORED and k != "ckpt_dir":
+            assert got[k] == v, k
+    assert got["ckpt_dir"] == str(ck)  # restored: the resumed run writes beside its checkpoint
+    # the resumed epoch is the uninterrupted run's epoch 1, bit for bit: no setting was forgotten
+    assert all(torch.equal(w_full[k], w_res[k]) for k in w_full)
+    h_full = read_checkpoint(root / "full" / "hg_ckpt_1.pth")["history"]
+    h_res = read_checkpoint(ck / "hg_ckpt_1.pth")["history"]
+    assert [r["train_loss"] for r in h_res] == [r["train_loss"] for r in h_full]
+    assert [r["lr"] for r in h_res] == [r["lr"] for r in h_full] == [0.001, 0.0005]
+
+
+def test_data_given_resume_of_a_64px_batch2_checkpoint_trains(runs, capsys):
+    # the issue's crash: sizes were checked before the checkpoint's 64 px were applied, batch 1 stayed
+    root, data = runs
+    ck = _copy(root, "with_data")
+    assert cli.main(["--ckpt", str(ck / "hg_ckpt_0.pth"), "--data_dir", str(data)]) == 0
+    assert read_checkpoint(ck / "hg_ckpt_1.pth")["config"]["train"]["batch_size"] == 2
+
+
+def test_flags_given_again_win_and_one_line_says_so(runs, capsys):
+    root, data = runs
+    ck = _copy(root, "override")
+    capsys.readouterr()
+    assert cli.main(["--ckpt", str(ck / "hg_ckpt_0.pth"), "--lr", "0.004", "--batch_size", "3",
+                     "--max_samples", "3", "--ckpt_dir", str(ck) + "/"]) == 0
+    out = capsys.readouterr().out
+    notes = [ln for ln in out.splitlines() if ln.startswith("note: resuming")]
+    assert len(notes) == 1, out
+    assert "--lr 0.004 (checkpoint: 0.002)" in notes[0] and "--batch_size 3 (checkpoint: 2)" in notes[0]
+    # given again with the checkpoint's value (the folder spelled otherwise): nothing to say
+    assert "max_samples" not in notes[0] and "ckpt_dir" not in notes[0]
+    ckpt = read_checkpoint(ck / "hg_ckpt_1.pth")
+    stored = stored_flags(ckpt["config"], ck / "hg_ckpt_1.pth")
+    assert stored["lr"] == 0.004 and stored["batch_size"] == 3
+    assert stored["stack_loss"] == "last"  # not given: still the checkpoint's
+    # the schedule continues with the given lr: 0.004 * 0.5 ** 1 in epoch 1, then the step to epoch 2
+    assert ckpt["history"][-1]["lr"] == pytest.approx(0.004 * 0.5 ** 2)
+    assert ckpt["optimizer_state_dict"]["param_groups"][0]["lr"] == pytest.approx(0.004 * 0.5 ** 2)
+
+
+def test_sizes_are_checked_with_the_checkpoints_settings(runs, capsys):
+    root, data = runs
+    ck = _copy(root, "batch1")
+    rc = cli.main(["--ckpt", str(ck / "hg_ckpt_0.pth"), "--batch_size", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --input_size 64 with --batch_size 1"), err
+    assert not (ck / "hg_ckpt_1.pth").exists()
+
+
+def test_checkpoint_without_stored_settings_says_so(capsys):
+    from utils.config import Config
+
+    cfg = Config()
+    assert restore_training_settings(cfg, "old.pth", {"model_config": {}}, set()) == {}
+    assert "old.pth stores no training settings" in capsys.readouterr().out
+    assert cfg == Config()
+
+
+def test_abbreviated_flags_are_refused_and_given_is_exact(capsys):
+    for argv in (["--input", "256"], ["--feat", "32"], ["--batch", "2"]):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.strip() == f"error: unrecognized arguments: {' '.join(argv)}", err
+        with pytest.raises(ConfigError):
+            parse_config(argv)
+    _, given = parse_config(["--input_size=256", "--debug", "--data_dir=--x", "--features", "32"])
+    assert given == {"input_size", "debug", "data_dir", "features"}

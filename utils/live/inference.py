@@ -1,0 +1,364 @@
+"""Corner detection on single frames for live use: preprocessing, torch/ONNX network, peaks, 3-D points.
+
+:class:`CornerDetector` turns one depth frame (full 480x640 or already cropped) into
+ranked corners in the crop and full frame, with a median depth and a pinhole 3-D
+point each. The preprocessing is the dataset's own (crop, normalise, channels, trim,
+letterbox), read from the checkpoint's stored configuration.
+
+``python -m utils.tools.latency --bench`` (formerly ``python -m utils.live.inference --bench``, which still
+forwards there) measures latency per frame for each precision and backend (the README's table).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from data.files.format import DatasetError
+from data.samples.preprocess import PreprocessSpec, preprocess
+from data.samples.transforms import Letterbox
+from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
+
+# OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
+XTION_INTRINSICS = (570.3422, 570.3422, 319.5, 239.5)
+DEFAULT_THRESHOLD = 0.3  # of the target gaussians' 1.0 peak
+STAGES = ("preprocess", "network", "peaks")
+
+Network = Callable[[torch.Tensor], torch.Tensor]  # (B, C, S, S) input -> (B, 1, S, S) heatmap
+
+
+InputSpec = PreprocessSpec  # the preprocessing a checkpoint was trained with: one class, data/samples/preprocess.py
+
+
+@dataclass
+class Prepared:
+    """One frame ready for the network, with what is needed to read its output."""
+
+    x: torch.Tensor  # (1, C, S, S) float32
+    geom: Letterbox
+    depth_m: np.ndarray  # cropped and trimmed, metres, 0 = none
+    depth01: np.ndarray  # what the network saw (before channels), HxW in [0, 1]
+    rgb: np.ndarray | None  # cropped and trimmed uint8 RGB
+
+
+@dataclass
+class Corner:
+    score: float
+    crop_rc: tuple[float, float]
+    frame_rc: tuple[float, float]
+    depth_m: float | None
+    xyz_m: tuple[float, float, float] | None
+
+    def as_dict(self) -> dict:
+        r = _round
+        return {"score": r(self.score, 4), "crop_rc": [r(v, 2) for v in self.crop_rc],
+                "frame_rc": [r(v, 2) for v in self.frame_rc],
+                "depth_m": None if self.depth_m is None else r(self.depth_m, 4),
+                "xyz_m": None if self.xyz_m is None else [r(v, 4) for v in self.xyz_m]}
+
+
+@dataclass
+class Detection:
+    corners: list[Corner]
+    heat: torch.Tensor  # (S, S) last-stack heatmap in the input frame, float32
+    prepared: Prepared
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+
+    def heat_in_crop(self) -> np.ndarray:
+        """The heatmap resized to the cropped frame (for pictures)."""
+        from utils.visualize import heatmap_to_image_frame
+
+        return heatmap_to_image_frame(self.heat.cpu().numpy(), self.prepared.geom, self.prepared.depth_m.shape)
+
+
+def _round(v: float, nd: int) -> float:
+    return float(round(float(v), nd))
+
+
+# --- pure functions -------------------------------------------------------------------
+def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    """``fx,fy,cx,cy`` (pixels) -> tuple; fx and fy must be positive."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+        raise ValueError(f"--intrinsics expects fx,fy,cx,cy (4 numbers, fx and fy > 0), got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def window_median_depth(depth_m: np.ndarray, rc: Sequence[float], radius: int = 2) -> float | None:
+    """Median of the valid (finite, > 0) depth in the (2r+1)-square window at ``rc``; None if none.
+
+    The window is clamped to the image on every side: a window partly outside keeps its part
+    inside, one wholly outside (or a non-finite ``rc``) has no depth. Both ends are clamped, so a
+    negative end never wraps round as a Python slice would.
+    """
+    h, w = depth_m.shape[:2]
+    if not (math.isfinite(rc[0]) and math.isfinite(rc[1])):
+        return None
+    r, c = int(round(rc[0])), int(round(rc[1]))
+    r0, r1 = min(max(r - radius, 0), h), min(max(r + radius + 1, 0), h)
+    c0, c1 = min(max(c - radius, 0), w), min(max(c + radius + 1, 0), w)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    win = depth_m[r0:r1, c0:c1]
+    vals = win[np.isfinite(win) & (win > 0)]
+    return float(np.median(vals)) if vals.size else None
+
+
+def on_image(pk: np.ndarray, geom: Letterbox, shape: tuple[int, int]) -> np.ndarray:
+    """Flags of the input-frame peaks that lie on the image part of the letterboxed input, not its padding."""
+    pk = np.asarray(pk).reshape(-1, 2)
+    nh, nw = int(round(shape[0] * geom.scale)), int(round(shape[1] * geom.scale))  # as letterbox() places it
+    return ((pk[:, 0] >= geom.off_row) & (pk[:, 0] < geom.off_row + nh)
+            & (pk[:, 1] >= geom.off_col) & (pk[:, 1] < geom.off_col + nw))
+
+
+def backproject(frame_rc: Sequence[float], z: float, intrinsics: Sequence[float]) -> tuple[float, float, float]:
+    """Pinhole camera-frame point (x right, y down, z forward, metres) of pixel (row, col) at depth z."""
+    fx, fy, cx, cy = intrinsics
+    return ((frame_rc[1] - cx) * z / fx, (frame_rc[0] - cy) * z / fy, z)
+
+
+def detection_record(frame: int, t: float, corners: Sequence[Corner]) -> dict:
+    """One JSON line of the real-time output (schema in docs/realtime.md)."""
+    return {"frame": int(frame), "t": _round(t, 6), "corners": [c.as_dict() for c in corners]}
+
+
+def percentile_ms(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q) * 1000.0) if len(values) else math.nan
+
+
+# --- preprocessing -----------------------------------------------------------------
+def prepare(depth_m: np.ndarray, rgb: np.ndarray | None, spec: InputSpec) -> Prepared:
+    """Crop, normalise, build channels, trim and letterbox one frame: :func:`data.samples.preprocess.preprocess`,
+    the dataset's own path, with a batch axis."""
+    p = preprocess(depth_m, spec, rgb=rgb)
+    return Prepared(x=p.x[None], geom=p.geom, depth_m=p.depth_m, depth01=p.depth01, rgb=p.rgb)
+
+
+# --- networks ------------------------------------------------------------------------
+def torch_network(model: torch.nn.Module, precision: str, device: torch.device, compile: bool = False) -> Network:
+    """Callable running the last stack of ``model`` under inference mode and autocast.
+
+    bf16 on the CPU runs the eager fast path instead (``models.fused.FusedHourglass``: BatchNorm folded,
+    oneDNN-fused convolutions, fp32 heads). ``compile``: the folded model through ``torch.compile``
+    (``utils.runtime.compiled_inference``); the first frame then takes tens of seconds.
+    """
+    from models.hourglass import inference_kwargs
+    from utils.runtime import autocast, compiled_inference, memory_format
+
+    if compile:
+        fast = compiled_inference(model, precision, device)
+        return lambda x: fast(x)[-1].float()
+    from models import fused
+    from models.hourglass import StackedHourglass
+
+    if precision == "bf16" and device.type == "cpu" and isinstance(model, StackedHourglass) and fused.available():
+        # the eager fast path: BatchNorm folded, oneDNN-fused convolutions, bf16 channels_last, fp32 heads
+        net = fused.FusedHourglass(model.eval())
+        return lambda x: net(x)[-1]
+    mem = memory_format(precision, device)
+    model = model.eval().to(device).to(memory_format=mem)
+    kw = inference_kwargs(model)
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode(), autocast(precision, device):
+            out = model(x.to(device, non_blocking=True).contiguous(memory_format=mem), **kw)[-1]
+        return out.float()
+
+    return run
+
+
+def onnx_network(path: str | Path, spec: InputSpec, threads: int = 0) -> Network:
+    """Callable running an exported model with onnxruntime; its input must fit ``spec``."""
+    from utils.optional import require
+
+    ort = require("onnxruntime", "--backend onnx")
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: ONNX model not found (export one with python -m utils.live.export)")
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+    try:
+        sess = ort.InferenceSession(str(path), opts, providers=_ort_providers(ort))
+    except Exception as e:  # onnxruntime raises its own exception types for bad files
+        raise DatasetError(f"{path}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
+    inp = sess.get_inputs()[0]
+    want = [spec.in_channels, spec.input_size, spec.input_size]
+    if list(inp.shape[1:]) != want:
+        raise DatasetError(f"{path}: ONNX input is {inp.shape}, but the checkpoint's preprocessing gives "
+                           f"[batch, {', '.join(map(str, want))}]; export it from this checkpoint")
+    name, out_name = inp.name, sess.get_outputs()[0].name
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        y = sess.run([out_name], {name: np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)})[0]
+        return torch.from_numpy(y)
+
+    return run
+
+
+def _ort_providers(ort) -> list[str]:
+    have = ort.get_available_providers()
+    return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in have]
+
+
+def load_checkpoint_model(ckpt: str | Path) -> tuple[torch.nn.Module, InputSpec]:
+    """Model with the checkpoint's weights and the preprocessing stored with it."""
+    from utils.builders import load_for_inference
+    from utils.config import Config
+
+    cfg = Config()
+    model, _ = load_for_inference(str(ckpt), cfg, set())
+    return model, InputSpec.from_data_config(cfg.data_config())
+
+
+def choose_precision(precision: str, device: torch.device, warn: bool = True) -> str:
+    """Resolve ``auto``; bf16 on a CPU without native bf16 falls back to fp32 (it would be slower)."""
+    from utils.runtime import cpu_has_fast_bf16, resolve_precision
+
+    p = resolve_precision(precision, device)
+    if p == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16():
+        if warn:
+            print("warning: this CPU has no native bf16 (AVX512-BF16/AMX); using fp32", file=sys.stderr)
+        return "fp32"
+    return p
+
+
+# --- the detector ----------------------------------------------------------------------
+class CornerDetector:
+    """Frame -> ranked corners. ``net`` is the test seam: any (B,C,S,S) -> (B,1,S,S) callable."""
+
+    def __init__(self, spec: InputSpec, net: Network, *, threshold: float = DEFAULT_THRESHOLD,
+                 max_corners: int = 4, min_distance: float = MIN_DISTANCE,
+                 intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = 2,
+                 device: torch.device | None = None, name: str = "model"):
+        self.spec, self.net = spec, net
+        self.threshold, self.max_corners, self.min_distance = float(threshold), int(max_corners), float(min_distance)
+        self.intrinsics = tuple(float(v) for v in intrinsics)
+        self.window = int(window)
+        self.device = device or torch.device("cpu")
+        self.name = name
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: str | Path, *, backend: str = "torch", onnx_path: str | Path | None = None,
+                        precision: str = "fp32", device: str = "cpu", compile: bool = False,
+                        **kw) -> CornerDetector:
+        """Detector from a checkpoint (torch) or a checkpoint plus its ONNX export (onnx).
+
+        ``compile`` (torch backend): ``torch.compile`` the folded model; a slow first frame, faster after.
+        """
+        from utils.runtime import pick_device
+
+        dev = pick_device(device)
+        model, spec = load_checkpoint_model(ckpt)
+        if backend == "torch":
+            net = torch_network(model, choose_precision(precision, dev), dev, compile=compile)
+        elif backend == "onnx":
+            if compile:
+                raise ValueError("--compile applies to --backend torch")
+            if onnx_path is None:
+                raise ValueError("--backend onnx needs --onnx MODEL.onnx (python -m utils.live.export makes one)")
+            if precision not in ("auto", "fp32"):
+                raise ValueError(f"--precision {precision} applies to --backend torch; the ONNX model runs in fp32")
+            net = onnx_network(onnx_path, spec)
+            dev = torch.device("cpu")
+        else:
+            raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
+        return cls(spec, net, device=dev, name=Path(ckpt).name, **kw)
+
+    def peaks(self, heat: torch.Tensor, geom: Letterbox, shape: tuple[int, int] | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Ranked peaks reaching ``threshold`` (max-pool NMS on the tensor), in the input frame.
+
+        With ``shape`` (the cropped image's rows and columns), peaks on the letterbox padding are
+        dropped before the best ``max_corners`` are taken: the padding is no part of the crop.
+        """
+        none = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.float32)
+        top = float(heat.max())
+        if not math.isfinite(top) or top < self.threshold or top <= 0:
+            return none
+        # find_peaks_torch thresholds relative to the maximum; this makes it the absolute --threshold
+        (pk, vals), = find_peaks_torch(heat[None, None], self.min_distance * geom.scale, self.threshold / top)
+        if shape is not None:
+            keep = on_image(pk, geom, shape)
+            pk, vals = pk[keep], vals[keep]
+        return pk[:self.max_corners], vals[:self.max_corners]
+
+    def corners_from_peaks(self, pk: np.ndarray, vals: np.ndarray, prep: Prepared) -> list[Corner]:
+        """Crop/frame coordinates, window-median depth and 3-D point of each input-frame peak.
+
+        A peak on the letterbox padding is dropped (it would be a point outside the crop); the others
+        are clamped to the crop's pixel range (a peak on the image's outermost input pixel can map up
+        to half a pixel past the last crop pixel), so every corner lies in the crop.
+        """
+        out = []
+        off = self.spec.offset
+        h, w = prep.depth_m.shape[:2]
+        keep = on_image(pk, prep.geom, (h, w))
+        for rc, v in zip(prep.geom.to_image(np.asarray(pk).reshape(-1, 2)[keep]), np.asarray(vals)[keep]):
+            crop_rc = (min(max(float(rc[0]), 0.0), h - 1.0), min(max(float(rc[1]), 0.0), w - 1.0))
+            frame_rc = (crop_rc[0] + off[0], crop_rc[1] + off[1])
+            z = window_median_depth(prep.depth_m, crop_rc, self.window)
+            if z is not None:
+                z = _round(z, 4)  # rounded first so that xyz_m[2] == depth_m exactly in the output
+            xyz = None if z is None else backproject(frame_rc, z, self.intrinsics)
+            out.append(Corner(float(v), crop_rc, frame_rc, z, xyz))
+        return out
+
+    def detect(self, depth_m: np.ndarray, rgb: np.ndarray | None = None) -> Detection:
+        """Run one frame; ``timings`` holds seconds spent in preprocessing, network and peaks."""
+        t0 = time.perf_counter()
+        prep = prepare(depth_m, rgb, self.spec)
+        t1 = time.perf_counter()
+        heat = self.net(prep.x)
+        if heat.device.type == "cuda":
+            torch.cuda.synchronize()
+        t2 = time.perf_counter()
+        heat = heat.detach().float().reshape(heat.shape[-2:])
+        pk, vals = self.peaks(heat, prep.geom, prep.depth_m.shape[:2])
+        corners = self.corners_from_peaks(pk, vals, prep)
+        t3 = time.perf_counter()
+        return Detection(corners, heat, prep, {"preprocess": t1 - t0, "network": t2 - t1, "peaks": t3 - t2})
+
+
+class LatencyLog:
+    """Per-stage latencies of processed frames; the final summary line."""
+
+    def __init__(self) -> None:
+        self.stages: dict[str, list[float]] = {s: [] for s in (*STAGES, "total")}
+
+    def add(self, timings: dict[str, float]) -> None:
+        for s in STAGES:
+            self.stages[s].append(timings.get(s, 0.0))
+        self.stages["total"].append(sum(timings.get(s, 0.0) for s in STAGES))
+
+    @property
+    def frames(self) -> int:
+        return len(self.stages["total"])
+
+    def summary(self, wall_s: float) -> str:
+        parts = [f"{self.frames} frames"]
+        for s, v in self.stages.items():
+            parts.append(f"{s} p50 {percentile_ms(v, 50):.1f} ms p95 {percentile_ms(v, 95):.1f} ms")
+        fps = self.frames / wall_s if wall_s > 0 else 0.0
+        return "; ".join(parts) + f"; {fps:.1f} fps"
+
+
+if __name__ == "__main__":
+    # the latency benchmark moved to utils/tools/latency.py; ``python -m utils.live.inference --bench`` still runs it
+    # (by module name, not by import: utils.tools.latency imports this module)
+    import runpy
+
+    runpy.run_module("utils.tools.latency", run_name="__main__", alter_sys=True)

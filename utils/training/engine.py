@@ -1,0 +1,135 @@
+"""One training epoch and one evaluation pass; both return dicts of numbers, printing is elsewhere."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from data.samples.transforms import Letterbox
+from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD, find_peaks_torch
+from utils.metrics.report import MATCH_PX, ImageScore, score_image, summarize
+from utils.runtime import autocast
+
+
+@dataclass
+class EvalSettings:
+    min_distance: float = MIN_DISTANCE
+    peak_threshold: float = PEAK_THRESHOLD
+    match_px: float = MATCH_PX
+
+
+def heatmap_loss(outputs: list[torch.Tensor], target: torch.Tensor, stack_loss: str = "all") -> torch.Tensor:
+    """MSE of each stack's heatmap against the target, summed over stacks (or the last only)."""
+    used = outputs if stack_loss == "all" else outputs[-1:]
+    return sum(F.mse_loss(o.float(), target) for o in used)
+
+
+def peaks_in_image_frame(heatmaps: torch.Tensor, geoms: torch.Tensor, ev: EvalSettings
+                         ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Ranked peaks of a batch of last-stack heatmaps, in cropped-frame pixels.
+
+    ``min_distance`` is given in cropped-frame pixels and scaled to the input here.
+    """
+    geo = [Letterbox.from_array(g.tolist()) for g in geoms]
+    out: list = [None] * len(geo)
+    scales = sorted({g.scale for g in geo})
+    for s in scales:
+        idx = [i for i, g in enumerate(geo) if g.scale == s]
+        found = find_peaks_torch(heatmaps[idx], ev.min_distance * s, ev.peak_threshold)
+        for i, (pk, val) in zip(idx, found):
+            out[i] = (geo[i].to_image(pk), val)
+    return out
+
+
+def score_batch(heatmaps: torch.Tensor, batch: dict, ev: EvalSettings) -> list[ImageScore]:
+    peaks = peaks_in_image_frame(heatmaps, batch["geom"], ev)
+    return [score_image(pk, c.numpy(), ev.match_px) for (pk, _), c in zip(peaks, batch["corners"])]
+
+
+def optimizer_step(loss: torch.Tensor, optimizer: torch.optim.Optimizer, scaler=None) -> None:
+    """Backward and step, through the gradient scaler when fp16 needs one."""
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        loss.backward()
+        optimizer.step()
+
+
+def _to_device(batch: dict, device: torch.device, mem_format: torch.memory_format):
+    x = batch["image"].to(device, non_blocking=True).contiguous(memory_format=mem_format)
+    return x, batch["target"].to(device, non_blocking=True)
+
+
+def train_one_epoch(model: torch.nn.Module, loader, optimizer: torch.optim.Optimizer, device: torch.device,
+                    precision: str, stack_loss: str, ev: EvalSettings, epoch: int, scaler=None,
+                    mem_format: torch.memory_format = torch.contiguous_format, show_progress: bool = True,
+                    max_grad_norm: float | None = None, keep_scores: bool = False) -> dict:
+    """Train one epoch; metrics come from the (augmented) training batches, as the original did.
+
+    ``keep_scores`` adds the per-image scores under ``scores`` (to reduce them over processes).
+    """
+    model.train()
+    total, count, scores = 0.0, 0, []
+    bar = tqdm(loader, desc=f"Epoch {epoch}", leave=False, disable=not show_progress, dynamic_ncols=True)
+    for batch in bar:
+        x, target = _to_device(batch, device, mem_format)
+        with autocast(precision, device):
+            outputs = model(x)
+        loss = heatmap_loss(outputs, target, stack_loss)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"training loss became {loss.item()} at epoch {epoch}; "
+                                     "lower --lr or use --precision fp32")
+        optimizer_step(loss, optimizer, scaler)
+        n = x.shape[0]
+        total += loss.item() * n
+        count += n
+        scores += score_batch(outputs[-1].detach().float().cpu(), batch, ev)
+        bar.set_postfix(loss=f"{total / count:.4f}")
+    bar.close()
+    out = {"loss": total / max(count, 1), "samples": count, **summarize(scores)}
+    if keep_scores:
+        out["scores"] = scores
+    return out
+
+
+@dataclass
+class EvalResult:
+    summary: dict
+    scores: list[ImageScore] = field(default_factory=list)
+    peaks: list = field(default_factory=list)  # per image: (peaks in crop frame, values)
+    heatmaps: list = field(default_factory=list)  # per image: last heatmap (input frame), when kept
+    corners: list = field(default_factory=list)  # per image: (K, 2) corners in crop frame, NaN = invisible
+
+
+@torch.no_grad()
+def evaluate(model: torch.nn.Module, loader, device: torch.device, precision: str, stack_loss: str,
+             ev: EvalSettings, keep_heatmaps: bool = False, show_progress: bool = True,
+             mem_format: torch.memory_format = torch.contiguous_format, desc: str = "eval") -> EvalResult:
+    """Loss and the report's metrics over a loader (no augmentation expected)."""
+    model.eval()
+    total, count = 0.0, 0
+    res = EvalResult(summary={})
+    for batch in tqdm(loader, desc=desc, leave=False, disable=not show_progress, dynamic_ncols=True):
+        x, target = _to_device(batch, device, mem_format)
+        with autocast(precision, device):
+            outputs = model(x)
+        loss = heatmap_loss(outputs, target, stack_loss)
+        total += loss.item() * x.shape[0]
+        count += x.shape[0]
+        heat = outputs[-1].float().cpu()
+        peaks = peaks_in_image_frame(heat, batch["geom"], ev)
+        res.peaks += peaks
+        res.corners += [c.numpy() for c in batch["corners"]]
+        res.scores += [score_image(pk, c.numpy(), ev.match_px) for (pk, _), c in zip(peaks, batch["corners"])]
+        if keep_heatmaps:
+            res.heatmaps += [h[0].numpy() for h in heat]
+    res.summary = {"loss": total / count if count else math.nan, "samples": count, **summarize(res.scores)}
+    return res
