@@ -28,8 +28,11 @@ from data.files.format import DatasetError
 from utils.checkpoint import CheckpointError
 from utils.config import Parser
 from utils.heatmaps.peaks import MIN_DISTANCE
+from utils.live.frames import CAMERA_TIMEOUT, DEPTH_SCALE, MAX_DT
 from utils.live.inference import (
     DEFAULT_THRESHOLD,
+    DEPTH_WINDOW,
+    MAX_CORNERS,
     XTION_INTRINSICS,
     CornerDetector,
     Detection,
@@ -53,10 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "camera:N (OpenNI2 device) or camera:FILE (depth video)")
     ap.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD,
                     help="a corner's heatmap peak must reach this (targets peak at 1.0)")
-    ap.add_argument("--max_corners", type=int, default=4, help="at most this many corners per frame")
+    ap.add_argument("--max_corners", type=int, default=MAX_CORNERS, help="at most this many corners per frame")
     ap.add_argument("--min_distance", type=float, default=MIN_DISTANCE,
                     help="min distance between corners, crop pixels")
-    ap.add_argument("--window", type=int, default=2, help="depth median over a (2W+1)-square window")
+    ap.add_argument("--window", type=int, default=DEPTH_WINDOW, help="depth median over a (2W+1)-square window")
     ap.add_argument("--intrinsics", default=None,
                     help="fx,fy,cx,cy in full-frame pixels (default: the bag's camera_info, else Xtion "
                          + ",".join(str(v) for v in XTION_INTRINSICS) + ")")
@@ -88,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--info_topic", default=None,
                      help="camera_info topic giving the intrinsics (default: the depth topic's, e.g. "
                           "/camera/depth_registered/camera_info)")
-    ros.add_argument("--camera_timeout", type=float, default=2.0,
+    ros.add_argument("--camera_timeout", type=float, default=CAMERA_TIMEOUT,
                      help="warn after this many seconds without a depth image (0 = never)")
     ros.add_argument("--node_name", default="towel_corners", help="ROS node name")
     ros.add_argument("--poses_topic", default="towel_corners/poses", help="geometry_msgs/PoseArray of grasp points")
@@ -97,9 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="visualization_msgs/MarkerArray: spheres and labels for rviz")
     ros.add_argument("--image_topic", default="towel_corners/image",
                      help="sensor_msgs/Image: heatmap | picture with the corners (rendered only when subscribed)")
-    ap.add_argument("--max_dt", type=float, default=1 / 60, help="max depth-RGB time gap, s")
+    ap.add_argument("--max_dt", type=float, default=MAX_DT, help="max depth-RGB time gap, s")
     ap.add_argument("--every", type=int, default=1, help="bags: keep every K-th frame")
-    ap.add_argument("--depth_scale", type=float, default=0.01, help="camera:FILE: metres per grey level")
+    ap.add_argument("--depth_scale", type=float, default=DEPTH_SCALE, help="camera:FILE: metres per grey level")
     return ap
 
 

@@ -58,6 +58,20 @@ def test_one_default_per_constant():
     assert realtime.build_parser().get_default("min_distance") == md
 
 
+def test_the_live_defaults_are_defined_once():
+    from utils.live import frames, inference, ros_node, sources
+
+    ap = realtime.build_parser()
+    det = inspect.signature(inference.CornerDetector.__init__).parameters
+    assert ap.get_default("threshold") == det["threshold"].default == inference.DEFAULT_THRESHOLD
+    assert ap.get_default("max_corners") == det["max_corners"].default == inference.MAX_CORNERS
+    assert ap.get_default("window") == det["window"].default == inference.DEPTH_WINDOW
+    ros = inspect.signature(ros_node.RosSource.__init__).parameters
+    assert ap.get_default("max_dt") == ros["max_dt"].default == frames.MAX_DT
+    assert ap.get_default("camera_timeout") == ros["camera_timeout"].default == frames.CAMERA_TIMEOUT
+    assert ap.get_default("depth_scale") == inspect.signature(sources.open_source).parameters["depth_scale"].default
+
+
 def test_stored_configuration_by_sections_round_trips():
     cfg = Config.of(lr=0.002, features=32, depth_norm="plane", threshold=0.4)
     stored = cfg.to_dict()

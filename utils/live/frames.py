@@ -11,6 +11,11 @@ import numpy as np
 
 from data.files.format import DatasetError
 
+# the sources' defaults, which realtime.py's flags show
+MAX_DT = 1 / 60  # s: the largest depth-RGB time gap of a pair
+CAMERA_TIMEOUT = 2.0  # s without a depth image before a warning
+DEPTH_SCALE = 0.01  # metres per grey level of a depth video
+
 
 class SourceError(DatasetError):
     """A source cannot be opened or read; the message says why and what to do."""

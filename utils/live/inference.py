@@ -29,6 +29,8 @@ from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
 # OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
 XTION_INTRINSICS = (570.3422, 570.3422, 319.5, 239.5)
 DEFAULT_THRESHOLD = 0.3  # of the target gaussians' 1.0 peak
+MAX_CORNERS = 4  # a towel's
+DEPTH_WINDOW = 2  # a corner's depth: the median over a (2W+1)-square window
 STAGES = ("preprocess", "network", "peaks")
 
 Network = Callable[[torch.Tensor], torch.Tensor]  # (B, C, S, S) input -> (B, 1, S, S) heatmap
@@ -95,7 +97,7 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     return vals  # type: ignore[return-value]
 
 
-def window_median_depth(depth_m: np.ndarray, rc: Sequence[float], radius: int = 2) -> float | None:
+def window_median_depth(depth_m: np.ndarray, rc: Sequence[float], radius: int = DEPTH_WINDOW) -> float | None:
     """Median of the valid (finite, > 0) depth in the (2r+1)-square window at ``rc``; None if none.
 
     The window is clamped to the image on every side: a window partly outside keeps its part
@@ -241,8 +243,8 @@ class CornerDetector:
     """Frame -> ranked corners. ``net`` is the test seam: any (B,C,S,S) -> (B,1,S,S) callable."""
 
     def __init__(self, spec: InputSpec, net: Network, *, threshold: float = DEFAULT_THRESHOLD,
-                 max_corners: int = 4, min_distance: float = MIN_DISTANCE,
-                 intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = 2,
+                 max_corners: int = MAX_CORNERS, min_distance: float = MIN_DISTANCE,
+                 intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = DEPTH_WINDOW,
                  device: torch.device | None = None, name: str = "model"):
         self.spec, self.net = spec, net
         self.threshold, self.max_corners, self.min_distance = float(threshold), int(max_corners), float(min_distance)

@@ -28,7 +28,7 @@ import numpy as np
 
 from data.capture.ros_client import RosClient, connect, stamp_seconds
 from data.files.format import depth_to_metres
-from utils.live.frames import Frame, Source
+from utils.live.frames import CAMERA_TIMEOUT, MAX_DT, Frame, Source
 from utils.live.inference import Detection, percentile_ms
 
 # what openni2_launch publishes for an Xtion (`roslaunch openni2_launch openni2.launch depth_registration:=true`)
@@ -81,7 +81,7 @@ class RosSource(Source):
     """Live depth (+ RGB, + camera_info) topics; see the module docstring."""
 
     def __init__(self, flavour: str, depth_topic: str | None = None, rgb_topic: str | None = None,
-                 max_dt: float = 1 / 60, info_topic: str | None = None, camera_timeout: float = 2.0,
+                 max_dt: float = MAX_DT, info_topic: str | None = None, camera_timeout: float = CAMERA_TIMEOUT,
                  node_name: str = NODE_NAME, argv: list[str] | None = None,
                  should_stop: Callable[[], bool] = lambda: False, log: Callable[[str], None] | None = None):
         self.flavour, self.max_dt = flavour, float(max_dt)

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from data.files.format import DEPTH_SUFFIXES, DatasetError, depth_to_metres, natural_key, read_raw_array, read_rgb
-from utils.live.frames import Frame, Source, SourceError
+from utils.live.frames import DEPTH_SCALE, MAX_DT, Frame, Source, SourceError
 
 SPLIT_DIRS = ("train_dataset", "val_dataset")
 NO_OPENNI = ("camera:N needs OpenCV built with the OpenNI2 backend (this build has none: "
@@ -95,7 +95,7 @@ class BagSource(Source):
     """A ROS 1 ``.bag`` or ROS 2 bag folder, read with the ingest tool's :mod:`data.capture.rosbag`."""
 
     def __init__(self, path: str | Path, depth_topic: str | None = None, rgb_topic: str | None = None,
-                 max_dt: float = 1 / 60, every: int = 1):
+                 max_dt: float = MAX_DT, every: int = 1):
         from data.capture.rosbag import read_camera_info
 
         self.path = Path(path)
@@ -139,7 +139,7 @@ class CameraSource(Source):
     depth in metres (0 = no reading). ``cap`` is any object with VideoCapture's methods.
     """
 
-    def __init__(self, cap: Any, openni: bool, name: str, depth_scale: float = 0.01):
+    def __init__(self, cap: Any, openni: bool, name: str, depth_scale: float = DEPTH_SCALE):
         self.cap, self.openni, self.depth_scale = cap, openni, float(depth_scale)
         self.description = f"camera {name}" + (" (OpenNI2)" if openni else " (depth video)")
         self.name = name
@@ -151,7 +151,7 @@ class CameraSource(Source):
                 self.intrinsics = (focal, focal, 319.5, 239.5)
 
     @classmethod
-    def open(cls, target: str, depth_scale: float = 0.01) -> CameraSource:
+    def open(cls, target: str, depth_scale: float = DEPTH_SCALE) -> CameraSource:
         """``target`` is a device number (OpenNI2) or a video file path."""
         import cv2
 
@@ -203,7 +203,7 @@ class CameraSource(Source):
 
 # --- parsing --source -------------------------------------------------------------------
 def open_source(spec: str, *, depth_topic: str | None = None, rgb_topic: str | None = None,
-                max_dt: float = 1 / 60, every: int = 1, depth_scale: float = 0.01, **ros_kw: Any) -> Source:
+                max_dt: float = MAX_DT, every: int = 1, depth_scale: float = DEPTH_SCALE, **ros_kw: Any) -> Source:
     """Source from a ``--source`` value (see the module docstring).
 
     ``ros_kw`` (info_topic, camera_timeout, node_name, argv, should_stop) go to :class:`utils.live.ros_node.RosSource`.
