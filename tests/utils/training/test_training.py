@@ -11,7 +11,6 @@ import pytest
 import torch
 
 import main as cli
-from data.synthetic.tiny import write_dataset
 from models.hourglass import fast_inference_model
 from tests.helpers.cli import ROOT
 from utils.builders import make_dataset, make_loader, model_from_config
@@ -30,8 +29,8 @@ def _cfg(data: Path, ckpt_dir: Path, **kw) -> Config:
     return Config.of(**base)
 
 
-def test_resume_equals_uninterrupted(tmp_path):
-    data = write_dataset(tmp_path / "data", 4, 2, seed=11)
+def test_resume_equals_uninterrupted(tiny_dataset, tmp_path):
+    data = tiny_dataset(4, 2, seed=11)
     full = fit(_cfg(data, tmp_path / "a", num_epochs=3), set(), show_progress=False)
     fit(_cfg(data, tmp_path / "b", num_epochs=3), set(), show_progress=False, stop_after=2)
     resumed = fit(_cfg(data, tmp_path / "b", num_epochs=3, ckpt=str(tmp_path / "b" / "hg_ckpt_1.pth")),
@@ -44,8 +43,8 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_checkpoint_contents(tmp_path):
-    data = write_dataset(tmp_path / "data", 2, 1, seed=12)
+def test_checkpoint_contents(tiny_dataset, tmp_path):
+    data = tiny_dataset(2, 1, seed=12)
     fit(_cfg(data, tmp_path / "ck", num_epochs=1), set(), show_progress=False)
     ck = read_checkpoint(tmp_path / "ck" / "hg_ckpt_0.pth")
     for key in ("epoch", "model_state_dict", "optimizer_state_dict", "scheduler_state_dict", "loss",
@@ -64,10 +63,10 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def test_tiny_model_learns_its_training_samples(tmp_path, one_thread):
+def test_tiny_model_learns_its_training_samples(tiny_dataset, tmp_path, one_thread):
     """A 32-feature hourglass at 128 px reaches 100% 1-precision on its 4 samples (eval mode), and its
     metrics in bf16 equal fp32's within 1 percentage point."""
-    data = write_dataset(tmp_path / "data", 4, 1, seed=1)
+    data = tiny_dataset(4, 1, seed=1)
     cfg = Config.of(data_dir=str(data), features=32, input_size=128, batch_size=2, augment=False, sigma=14,
                  lr=2e-3)
     torch.manual_seed(0)
@@ -109,8 +108,8 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
                           text=True, timeout=300)
 
 
-def test_cli_train_evaluate_save_pictures(tmp_path):
-    data = write_dataset(tmp_path / "data", 4, 2, seed=13)
+def test_cli_train_evaluate_save_pictures(tiny_dataset, tmp_path):
+    data = tiny_dataset(4, 2, seed=13)
     ck, logs, out = tmp_path / "ck", tmp_path / "logs", tmp_path / "out"
     r = _run(["--data_dir", str(data), "--num_epochs", "1", "--features", "16", "--input_size", "64",
               "--ckpt_dir", str(ck), "--log_dir", str(logs), "--batch_size", "2"], tmp_path)
@@ -131,8 +130,8 @@ def test_cli_train_evaluate_save_pictures(tmp_path):
     assert Image.open(out / "image0.png").size == (3 * 495 + 8, 304)
 
 
-def test_pictures_without_rgb_warn_not_crash(tmp_path, capsys):
-    data = write_dataset(tmp_path / "data", 2, 2, seed=14, rgb=False)
+def test_pictures_without_rgb_warn_not_crash(tiny_dataset, tmp_path, capsys):
+    data = tiny_dataset(2, 2, seed=14, rgb=False)
     assert cli.main(["--data_dir", str(data), "--num_epochs", "1", "--ckpt_dir", str(tmp_path / "ck"), *TINY]) == 0
     rc = cli.main(["--train", "False", "--ckpt", str(tmp_path / "ck" / "best_ckpt" / "model.pth"),
                    "--data_dir", str(data), "--save_imgs", "True", "--output_dir", str(tmp_path / "o")])
@@ -151,10 +150,10 @@ def _error(args: list[str], capsys) -> str:
     return lines[0]
 
 
-def test_cli_errors_are_one_clear_line(tmp_path, capsys):
+def test_cli_errors_are_one_clear_line(tiny_dataset, tmp_path, capsys):
     missing = tmp_path / "nope"
     assert str(missing) in _error(["--data_dir", str(missing), *TINY], capsys)
-    data = write_dataset(tmp_path / "data", 2, 1, seed=15)
+    data = tiny_dataset(2, 1, seed=15)
     (tmp_path / "empty" / "train_dataset").mkdir(parents=True)
     (tmp_path / "empty" / "val_dataset").mkdir()
     assert "no samples" in _error(["--data_dir", str(tmp_path / "empty"), *TINY], capsys)
@@ -171,8 +170,8 @@ def test_cli_errors_are_one_clear_line(tmp_path, capsys):
     assert str(img) in _error(["--data_dir", str(data), "--ckpt_dir", str(tmp_path / "c2"), *TINY], capsys)
 
 
-def test_cli_checkpoint_errors(tmp_path, capsys):
-    data = write_dataset(tmp_path / "data", 2, 1, seed=16)
+def test_cli_checkpoint_errors(tiny_dataset, tmp_path, capsys):
+    data = tiny_dataset(2, 1, seed=16)
     ck = tmp_path / "ck"
     assert cli.main(["--data_dir", str(data), "--num_epochs", "1", "--ckpt_dir", str(ck), *TINY]) == 0
     best = ck / "best_ckpt" / "model.pth"
@@ -185,7 +184,7 @@ def test_cli_checkpoint_errors(tmp_path, capsys):
     assert str(trunc) in _error(["--train", "False", "--ckpt", str(trunc), "--data_dir", str(data)], capsys)
 
 
-def test_gpu_checkpoint_loads_on_cpu(tmp_path, monkeypatch, capsys):
+def test_gpu_checkpoint_loads_on_cpu(tiny_dataset, tmp_path, monkeypatch, capsys):
     """A checkpoint saved from CUDA tensors (every storage tagged 'cuda:0' in the file, as torch.save writes
     them on a GPU machine) loads, evaluates and resumes on a machine without CUDA."""
     import io
@@ -196,7 +195,7 @@ def test_gpu_checkpoint_loads_on_cpu(tmp_path, monkeypatch, capsys):
     from utils.builders import model_from_dict
     from utils.checkpoint import load_model_state, save_checkpoint
 
-    data = write_dataset(tmp_path / "data", 2, 1, seed=17)
+    data = tiny_dataset(2, 1, seed=17)
     fit(_cfg(data, tmp_path / "ck", num_epochs=1), set(), show_progress=False)
     ck = read_checkpoint(tmp_path / "ck" / "hg_ckpt_0.pth")
     assert all(v.device.type == "cpu" for v in ck["model_state_dict"].values())
@@ -227,8 +226,8 @@ def test_gpu_checkpoint_loads_on_cpu(tmp_path, monkeypatch, capsys):
         assert read_checkpoint(tmp_path / "g.pth")["model_state_dict"]["stem_conv.weight"].device.type == "cpu"
 
 
-def test_earlier_run_checkpoints_are_kept_aside(tmp_path):
-    data = write_dataset(tmp_path / "data", 2, 1, seed=18)
+def test_earlier_run_checkpoints_are_kept_aside(tiny_dataset, tmp_path):
+    data = tiny_dataset(2, 1, seed=18)
     ck = tmp_path / "ck"
     fit(_cfg(data, ck, num_epochs=1), set(), show_progress=False)
     first = (ck / "best_ckpt" / "model.pth").read_bytes()
