@@ -27,7 +27,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from models.hourglass import Hourglass, Residual, StackedHourglass, fold_batchnorm
+from models.folding import fold_batchnorm
+from models.hourglass import Hourglass, Residual, StackedHourglass
 
 CL = torch.channels_last
 

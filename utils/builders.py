@@ -11,7 +11,8 @@ from torch.utils.data import DataLoader
 from data.files.format import CropBox, DatasetError
 from data.samples.channels import input_channels
 from data.samples.dataset import CornerDataset, DataConfig, collate
-from models.hourglass import PretrainedError, StackedHourglass, build_model, load_pretrained
+from models.hourglass import StackedHourglass, build_model
+from models.pretrained import PretrainedError, load_pretrained
 from utils.checkpoint import CheckpointError, check_config, load_model_state, read_checkpoint
 from utils.config import (  # noqa: F401 (NOT_RESTORED is also read from here)
     DATA_KEYS,

@@ -69,7 +69,8 @@ def compiled_inference(model: torch.nn.Module, precision: str, device: torch.dev
     """
     import torch._inductor.config as inductor_config
 
-    from models.hourglass import StackedHourglass, fast_inference_model, fold_batchnorm, inference_kwargs
+    from models.folding import fast_inference_model, fold_batchnorm, inference_kwargs
+    from models.hourglass import StackedHourglass
 
     dtype = DTYPES[precision]
     if not isinstance(model, StackedHourglass):  # another network (the benchmark's peer): cast only

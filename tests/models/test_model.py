@@ -6,7 +6,8 @@ import pytest
 import torch
 import torch.nn as nn
 
-from models.hourglass import StackedHourglass, build_model, map_bearpaw_key
+from models.hourglass import StackedHourglass, build_model
+from models.pretrained import map_bearpaw_key
 from utils.builders import load_pretrained_file
 from utils.checkpoint import CheckpointError
 

@@ -156,7 +156,7 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
     oneDNN-fused convolutions, fp32 heads). ``compile``: the folded model through ``torch.compile``
     (``utils.runtime.compiled_inference``); the first frame then takes tens of seconds.
     """
-    from models.hourglass import inference_kwargs
+    from models.folding import inference_kwargs
     from utils.runtime import autocast, compiled_inference, memory_format
 
     if compile:

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.hourglass import StackedHourglass, build_model, fold_batchnorm, inference_kwargs
+from models.folding import fold_batchnorm, inference_kwargs
+from models.hourglass import StackedHourglass, build_model
 from utils.runtime import cpu_has_fast_bf16, resolve_precision
 from utils.training.engine import heatmap_loss, optimizer_step
 

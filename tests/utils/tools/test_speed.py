@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from data.synthetic.tiny import write_dataset
-from models.hourglass import StackedHourglass, fold_batchnorm
+from models.folding import fold_batchnorm
+from models.hourglass import StackedHourglass
 from utils.builders import make_dataset, make_loader
 from utils.config import Config
 from utils.heatmaps.peaks import find_peaks, find_peaks_torch

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import main as cli
-from models.hourglass import fast_inference_model
+from models.folding import fast_inference_model
 from tests.helpers.cli import ROOT
 from utils.builders import make_dataset, make_loader, model_from_config
 from utils.checkpoint import read_checkpoint
