@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from data.files.format import DatasetError
+from data.files.errors import DatasetError
 from utils.checkpoint import CheckpointError
 from utils.config import ConfigError, parse_config
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.format import DatasetError
+from data.files.errors import DatasetError
 from utils.checkpoint import CheckpointError
 from utils.config import Parser
 from utils.heatmaps.peaks import MIN_DISTANCE
@@ -115,7 +115,7 @@ def _base(det: Detection) -> np.ndarray:
 
 
 def _circles(img: np.ndarray, det: Detection, color: tuple[int, int, int]) -> None:
-    import cv2
+    from data.files.opencv import cv2
 
     for c in det.corners:
         cv2.circle(img, (int(round(c.crop_rc[1])), int(round(c.crop_rc[0]))), 8, color, 2)
@@ -123,8 +123,7 @@ def _circles(img: np.ndarray, det: Detection, color: tuple[int, int, int]) -> No
 
 def render(det: Detection, other: Detection | None = None, caption: str = "") -> np.ndarray:
     """heatmap | RGB (or depth) with corners. With ``other``: heatmaps in red/green, circles likewise."""
-    import cv2
-
+    from data.files.opencv import cv2
     from utils.visualize import afmhot, draw_peaks
 
     # absolute scale (targets peak at 1): a frame without a towel should look dark, not be stretched
@@ -148,7 +147,7 @@ def render(det: Detection, other: Detection | None = None, caption: str = "") ->
 
 def display_available() -> bool:
     """A window can open: OpenCV has a GUI backend and (on Linux) a display is set."""
-    import cv2
+    from data.files.opencv import cv2
 
     if re.search(r"GUI:\s+NONE", cv2.getBuildInformation()):
         return False
@@ -175,7 +174,7 @@ class Outputs:
 
     def put(self, pic_rgb: np.ndarray) -> bool:
         """Write/show one picture; False when the user pressed q."""
-        import cv2
+        from data.files.opencv import cv2
 
         bgr = cv2.cvtColor(pic_rgb, cv2.COLOR_RGB2BGR)
         if self.size is None:
@@ -204,7 +203,7 @@ class Outputs:
         if self.writer is not None:
             self.writer.release()
         if self.window:
-            import cv2
+            from data.files.opencv import cv2
 
             cv2.destroyAllWindows()
 

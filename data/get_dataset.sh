@@ -37,11 +37,11 @@ has_dataset() {
   [[ -e "$1/meta.json" ]]
 }
 
-# SHA-256 over the sample files in a fixed order (data/files/format.py, fingerprint_manifest): equal fingerprints
+# SHA-256 over the sample files in a fixed order (data/files/layout.py, fingerprint_manifest): equal fingerprints
 # mean byte-identical datasets
 print_fingerprint() {
   local fp
-  fp="$(PYTHONPATH="$root${PYTHONPATH:+:$PYTHONPATH}" python -m data.files.format --fingerprint "$out")"
+  fp="$(PYTHONPATH="$root${PYTHONPATH:+:$PYTHONPATH}" python -m data.files.layout --fingerprint "$out")"
   echo "dataset fingerprint of $out (SHA-256 of its sample files): $fp"
 }
 

@@ -142,7 +142,7 @@ def group_of(m: str) -> str:
 def test_graph_is_read():
     g = import_graph()
     assert "data.samples.dataset" in g and "models.hourglass" in g and "utils.live.inference" in g
-    assert "data.files.format" in g["data.samples.dataset"]  # a module-level import is seen
+    assert "data.files.layout" in g["data.samples.dataset"]  # a module-level import is seen
 
 
 def test_no_import_circles():
@@ -189,6 +189,6 @@ def test_cycle_finder_and_lazy_imports(tmp_path):
     assert find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert find_cycles({"a": {"b"}, "b": set()}) == []
     src = tmp_path / "m.py"
-    src.write_text("def f():\n    from data.files.format import CANVAS\n    import utils.config\n")
+    src.write_text("def f():\n    from data.files.crop import CANVAS\n    import utils.config\n")
     mods = project_modules()
-    assert imports_of(src, "x.m", mods) == {"data.files.format", "utils.config"}
+    assert imports_of(src, "x.m", mods) == {"data.files.crop", "utils.config"}

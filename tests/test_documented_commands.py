@@ -47,5 +47,5 @@ def test_every_documented_command_runs_a_module_of_the_project():
 
 
 def test_a_moved_module_is_caught():
-    assert not runnable("data.format")  # moved to data.files.format
-    assert runnable("data.files.format") and runnable("data.synthetic")
+    assert not runnable("data.format") and not runnable("data.files.format")  # moved to data.files.layout
+    assert runnable("data.files.layout") and runnable("data.synthetic")

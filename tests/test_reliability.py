@@ -16,7 +16,9 @@ import tifffile
 import torch
 
 import main as cli
-from data.files.format import CROP_SHAPE, atomic_write_bytes, format_corners_csv
+from data.files.atomic import atomic_write_bytes
+from data.files.crop import CROP_SHAPE
+from data.files.labels import format_corners_csv
 from data.synthetic.tiny import make_sample, write_dataset
 from tests.helpers.cli import ENV, ROOT, TINY
 from utils.checkpoint import CheckpointError, read_checkpoint
@@ -128,7 +130,7 @@ def test_cli_skip_bad_warns_and_counts(broken_data, tmp_path):
 
 def test_cli_debug_shows_traceback(broken_data, tmp_path):
     args = ["--data_dir", str(broken_data), "--num_epochs", "1", "--ckpt_dir", str(tmp_path), *TINY]
-    from data.files.format import DatasetError
+    from data.files.errors import DatasetError
 
     with pytest.raises(DatasetError):
         cli.main([*args, "--debug"])

@@ -27,7 +27,8 @@ import numpy as np
 import pytest
 
 from data.capture.ros_client import strip_ros_args
-from data.files.format import CROP_SHAPE, FRAME_SHAPE, read_raw_array, read_rgb
+from data.files.crop import CROP_SHAPE, FRAME_SHAPE
+from data.files.images import read_raw_array, read_rgb
 from data.synthetic.tiny import write_dataset
 from tests.helpers.checkpoints import tiny_checkpoint
 from utils.live.ros_node import FrameSlot, info_topic_for

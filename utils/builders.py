@@ -8,7 +8,8 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from data.files.format import CropBox, DatasetError
+from data.files.crop import CropBox
+from data.files.errors import DatasetError
 from data.samples.channels import input_channels
 from data.samples.dataset import CornerDataset, DataConfig, collate
 from models.hourglass import StackedHourglass, build_model

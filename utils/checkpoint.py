@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from data.files.format import atomic_write_bytes
+from data.files.atomic import atomic_write_bytes
 
 FORMAT_VERSION = 1
 

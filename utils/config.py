@@ -15,7 +15,7 @@ import math
 import os
 from dataclasses import asdict, dataclass, field, fields
 
-from data.files.format import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
+from data.files.crop import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
 from data.samples.targets import SIGMA
 from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD
 from utils.metrics.f1 import F1_PX

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
+from data.files.opencv import cv2
 from data.samples.transforms import Letterbox
 
 PEAK_COLORS = ((255, 0, 0), (0, 255, 0), (255, 255, 0), (0, 128, 255))  # rank 1..4, RGB

@@ -18,19 +18,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
-from data.files.format import (
-    COLORS,
-    DEFAULT_CROP,
-    CropBox,
-    DatasetError,
-    natural_key,
-    read_rgb,
-    write_corners_csv,
-    write_rgb_png,
-)
+from data.files.crop import DEFAULT_CROP, CropBox
+from data.files.errors import DatasetError
+from data.files.images import read_rgb, write_rgb_png
+from data.files.labels import COLORS, write_corners_csv
+from data.files.layout import natural_key
+from data.files.opencv import cv2
 
 MIN_AREA = 6  # px; the synthetic generator labels tapes down to 6 visible px
 

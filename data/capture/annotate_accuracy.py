@@ -23,15 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from data.capture.annotate import annotate_rgb, load_colors
-from data.files.format import (
-    COLORS,
-    DEFAULT_CROP,
-    CropBox,
-    DatasetError,
-    natural_key,
-    read_corners_csv,
-    read_rgb,
-)
+from data.files.crop import DEFAULT_CROP, CropBox
+from data.files.errors import DatasetError
+from data.files.images import read_rgb
+from data.files.labels import COLORS, read_corners_csv
+from data.files.layout import natural_key
 
 SAMPLE_PNG = re.compile(r"^image\d+\.png$", re.IGNORECASE)
 

@@ -19,23 +19,11 @@ import numpy as np
 
 from data.capture.annotate import annotate_rgb, draw_preview, load_colors
 from data.capture.rosbag import choose_topics, iter_bag_frames, open_reader
-from data.files.format import (
-    COLORS,
-    DEFAULT_CROP,
-    DEPTH_SUFFIXES,
-    FRAME_SHAPE,
-    CropBox,
-    DatasetError,
-    crop_frame,
-    depth_to_metres,
-    natural_key,
-    read_corners_csv,
-    read_raw_array,
-    read_rgb,
-    write_corners_csv,
-    write_depth_tif,
-    write_rgb_png,
-)
+from data.files.crop import DEFAULT_CROP, FRAME_SHAPE, CropBox, crop_frame
+from data.files.errors import DatasetError
+from data.files.images import DEPTH_SUFFIXES, depth_to_metres, read_raw_array, read_rgb, write_depth_tif, write_rgb_png
+from data.files.labels import COLORS, read_corners_csv, write_corners_csv
+from data.files.layout import natural_key
 
 SPLITS = ("train_dataset", "val_dataset")
 SAMPLE_FILE = re.compile(r"^image(\d+)(?:_[a-z]+)?\.[a-z0-9]+$", re.IGNORECASE)

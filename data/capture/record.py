@@ -20,15 +20,9 @@ import numpy as np
 
 from data.capture.annotate import annotate_rgb, draw_preview
 from data.capture.rosbag import HW_DEPTH_TOPIC, RGB_TOPIC, decode_image
-from data.files.format import (
-    COLORS,
-    DEFAULT_CROP,
-    CropBox,
-    crop_frame,
-    depth_to_metres,
-    write_depth_tif,
-    write_rgb_png,
-)
+from data.files.crop import DEFAULT_CROP, CropBox, crop_frame
+from data.files.images import depth_to_metres, write_depth_tif, write_rgb_png
+from data.files.labels import COLORS
 
 NO_ROS = ("data.capture.record needs ROS: neither rospy (ROS 1) nor rclpy (ROS 2) is importable. Source your ROS "
           "setup (e.g. `source /opt/ros/humble/setup.bash`) and retry, or record a bag with `rosbag record` / "

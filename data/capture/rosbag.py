@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from data.files.format import DatasetError, depth_to_metres
+from data.files.errors import DatasetError
+from data.files.images import depth_to_metres
 
 HW_DEPTH_TOPIC = "/camera/depth_registered/hw_registered/image_rect_raw"  # 32FC1 metres, NaN = none
 SW_DEPTH_TOPIC = "/camera/depth_registered/sw_registered/image_rect_raw"  # 16UC1 millimetres, 0 = none

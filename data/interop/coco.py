@@ -16,16 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.format import (
-    COLORS,
-    DatasetError,
-    atomic_write_bytes,
-    depth_to_metres,
-    read_json_object,
-    read_raw_array,
-    read_rgb,
-    write_depth_tif,
-)
+from data.files.atomic import atomic_write_bytes
+from data.files.errors import DatasetError
+from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_depth_tif
+from data.files.labels import COLORS, read_json_object
 from data.interop.common import (
     SPLITS,
     Prepared,

@@ -20,21 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.format import (
-    CANVAS,
-    COLORS,
-    EXTRA_CORNER,
-    DatasetError,
-    atomic_write_bytes,
-    corner_names,
-    depth_to_metres,
-    format_corners_csv,
-    natural_key,
-    parse_corners_csv,
-    read_raw_array,
-    read_rgb,
-    write_depth_tif,
-)
+from data.files.atomic import atomic_write_bytes
+from data.files.crop import CANVAS
+from data.files.errors import DatasetError
+from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_depth_tif
+from data.files.labels import COLORS, EXTRA_CORNER, corner_names, format_corners_csv, parse_corners_csv
+from data.files.layout import natural_key
 
 SPLITS = ("train", "val")
 SAMPLE_NAME = re.compile(r"^image\d+$")
@@ -121,7 +112,7 @@ def scale_points(pts: np.ndarray, src: Sequence[int], dst: Sequence[int]) -> np.
 
 def resize_depth(depth: np.ndarray, shape: Sequence[int]) -> np.ndarray:
     """Nearest-neighbour (pixel-centre exact) resize: no invented depths between a reading and a hole."""
-    import cv2
+    from data.files.opencv import cv2
 
     if tuple(depth.shape[:2]) == tuple(shape):
         return depth
@@ -129,7 +120,7 @@ def resize_depth(depth: np.ndarray, shape: Sequence[int]) -> np.ndarray:
 
 
 def resize_rgb(rgb: np.ndarray, shape: Sequence[int]) -> np.ndarray:
-    import cv2
+    from data.files.opencv import cv2
 
     if tuple(rgb.shape[:2]) == tuple(shape):
         return rgb
@@ -139,7 +130,7 @@ def resize_rgb(rgb: np.ndarray, shape: Sequence[int]) -> np.ndarray:
 
 def write_png(path: Path, rgb: np.ndarray) -> None:
     """Lossless RGB PNG at zlib level 1, atomically: the default level spends most of a conversion's time."""
-    import cv2
+    from data.files.opencv import cv2
 
     ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8), cv2.COLOR_RGB2BGR),
                            [cv2.IMWRITE_PNG_COMPRESSION, 1])
@@ -250,7 +241,7 @@ def _is_num(x) -> bool:
 # --- the report's layout as a source -----------------------------------------------------------
 def read_report(src: Path) -> list[Sample]:
     """Samples of a folder with ``train_dataset``/``val_dataset`` (or one split folder itself)."""
-    from data.samples.dataset import list_samples
+    from data.files.layout import list_samples
 
     dirs = [(s, src / f"{s}_dataset") for s in SPLITS if (src / f"{s}_dataset").is_dir()]
     if not dirs:

@@ -18,7 +18,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from data.files.format import CANVAS, DatasetError
+from data.files.crop import CANVAS
+from data.files.errors import DatasetError
 from data.interop.common import (
     Sample,
     Stats,

@@ -14,7 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.format import DatasetError, natural_key, read_json_object, read_raw_array, read_rgb
+from data.files.errors import DatasetError
+from data.files.images import read_raw_array, read_rgb
+from data.files.labels import read_json_object
+from data.files.layout import natural_key
 from data.interop.common import Sample, positional_names
 
 KINDS = ("rgb", "depth", "mask")

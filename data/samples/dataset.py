@@ -11,24 +11,16 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from data.files.format import (  # noqa: F401 (the sample files' names and listing are also read from here)
-    CANVAS,
-    DEPTH_NAMES,
-    RGB_NAMES,
-    CropBox,
-    DatasetError,
-    SampleFiles,
-    list_samples,
-    natural_key,
-    read_corners_csv,
-    read_depth,
-    read_rgb,
-)
+from data.files.crop import CANVAS, CropBox
+from data.files.errors import DatasetError
+from data.files.images import read_depth, read_rgb
+from data.files.labels import read_corners_csv
+from data.files.layout import SampleFiles, list_samples
+from data.files.opencv import cv2
 from data.samples import transforms as T
 from data.samples.preprocess import (  # noqa: F401 (the normalisation's names are also read from here)
     DEPTH_NORMS,

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from data.files.format import CANVAS, CropBox, DatasetError, crop_frame
+from data.files.crop import CANVAS, CropBox, crop_frame
+from data.files.errors import DatasetError
 from data.samples.channels import input_channels, make_channels
 from data.samples.transforms import Letterbox, letterbox, letterbox_geometry, trim_excess
 

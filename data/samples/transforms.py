@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from data.files.format import CANVAS
+from data.files.crop import CANVAS
+from data.files.opencv import cv2
 
 
 def _outside_to_nan(corners: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from data.files.format import COLORS, DEFAULT_CROP
+from data.files.crop import DEFAULT_CROP
+from data.files.labels import COLORS
 
 
 def _low_sat_colour(rng: np.random.Generator, hue: tuple[float, float], sat: tuple[float, float],

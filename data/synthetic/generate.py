@@ -20,14 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.format import (
-    COLORS,
-    DEFAULT_CROP,
-    FRAME_SHAPE,
-    atomic_write_bytes,
-    write_corners_csv,
-    write_depth_tif,
-)
+from data.files.atomic import atomic_write_bytes
+from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
+from data.files.images import write_depth_tif
+from data.files.labels import COLORS, write_corners_csv
 from data.synthetic.cloth import Cloth, place
 from data.synthetic.common import _low_sat_colour, _round, corner_records, labels_from_render
 from data.synthetic.render import Camera, render, shade_rgb
@@ -186,7 +182,7 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
 def _write_png_fast(path: Path, rgb: np.ndarray) -> None:
     """RGB PNG through OpenCV, zlib level 1, "up" filter, Huffman-only: measured here 7.5 ms and 498 KB
     for a 480x640 frame against 22 ms and 550 KB at level 1 with the default filter and strategy."""
-    import cv2
+    from data.files.opencv import cv2
 
     opts = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
     if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # recent OpenCV (5.1 here); older ones keep the default filter
@@ -274,9 +270,9 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
     elapsed = time.perf_counter() - t0
     os.sync()  # the samples were written without a per-file fsync (os.sync cannot report errors; rename did)
     samples = [json.loads((state / "samples" / f"image{i}.json").read_text()) for i in range(params.num)]
-    from data.files.format import dataset_fingerprint
+    from data.files.layout import dataset_fingerprint
 
-    fingerprint = dataset_fingerprint(out)  # SHA-256 over the sample files, in the order data/files/format.py defines
+    fingerprint = dataset_fingerprint(out)  # SHA-256 over the sample files, in the order data/files/layout.py defines
     meta = {"generator": "data.synthetic.generate", "version": GENERATOR_VERSION, "seed": params.seed,
             "params": pdict, "sensor": SensorParams().to_dict(), "frame_shape": list(FRAME_SHAPE),
             "crop": str(DEFAULT_CROP), "colors": list(COLORS), "split": {"train": train, "val": val},
@@ -297,7 +293,7 @@ def _init_worker() -> None:
     # one thread per process: the 2 cores are shared and the workers already fill them
     os.environ["OMP_NUM_THREADS"] = "1"
     try:
-        import cv2
+        from data.files.opencv import cv2
 
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover - cv2 is a hard dependency elsewhere

@@ -14,7 +14,8 @@ import os
 import sys
 from pathlib import Path
 
-from data.files.format import DatasetError, natural_key
+from data.files.errors import DatasetError
+from data.files.layout import natural_key
 
 SAMPLE_EXTS = (".tif", ".tiff", ".png", ".csv", ".npy")
 

@@ -10,10 +10,11 @@ import argparse
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from data.files.format import read_corners_csv, read_depth, read_rgb, write_rgb_png
+from data.files.images import read_depth, read_rgb, write_rgb_png
+from data.files.labels import read_corners_csv
+from data.files.opencv import cv2
 from data.synthetic.stats import find_csvs
 
 DRAW = [(255, 0, 0), (0, 200, 0), (255, 230, 0), (0, 80, 255)]

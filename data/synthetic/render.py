@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from data.files.format import FRAME_SHAPE
+from data.files.crop import FRAME_SHAPE
 from data.synthetic.cloth import CORNER_UV_SIGN, Cloth, grid_faces, vertex_normals
 
 

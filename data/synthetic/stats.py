@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.format import COLORS, DatasetError, natural_key, read_corners_csv
+from data.files.errors import DatasetError
+from data.files.labels import COLORS, read_corners_csv
+from data.files.layout import natural_key
 
 # Counted from the 400 CSVs published with the report (see original-dataset-stats.md).
 ORIGINAL = {

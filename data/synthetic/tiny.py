@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from data.files.format import CROP_SHAPE, write_corners_csv, write_depth_tif, write_rgb_png
+from data.files.crop import CROP_SHAPE
+from data.files.images import write_depth_tif, write_rgb_png
+from data.files.labels import write_corners_csv
+from data.files.opencv import cv2
 
 
 def make_sample(rng: np.random.Generator, shape: tuple[int, int] = CROP_SHAPE, hide: bool = True

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from data.files.format import DEFAULT_CROP
+from data.files.crop import DEFAULT_CROP
 from data.synthetic.cloth import Cloth, place
 from data.synthetic.render import Camera, shade_rgb
 from data.synthetic.scene import Table, random_clutter, render_scene

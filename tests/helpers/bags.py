@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from data.capture.rosbag import HW_DEPTH_TOPIC, RGB_TOPIC, SW_DEPTH_TOPIC
-from data.files.format import DEFAULT_CROP
+from data.files.crop import DEFAULT_CROP
 from tests.helpers.scenes import draw_scene
 
 CROP_OFF = np.array([DEFAULT_CROP.top, DEFAULT_CROP.left], float)

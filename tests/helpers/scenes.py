@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data.files.format import COLORS
+from data.files.labels import COLORS
 
 PAPERBOARD = (176, 158, 122)  # low-saturation brown, like the report's background
 TOWEL = (205, 203, 198)

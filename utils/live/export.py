@@ -43,7 +43,7 @@ class LastHeatmap(torch.nn.Module):
 
 def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: bool = True) -> float | None:
     """Write ``out``; with ``verify``, return the max abs heatmap difference to torch on a test input."""
-    from data.files.format import atomic_write_bytes
+    from data.files.atomic import atomic_write_bytes
     from utils.optional import require
 
     onnx = require("onnx", "ONNX export (python -m utils.live.export)")
@@ -89,7 +89,7 @@ def max_abs_difference(net: torch.nn.Module, onnx_path: str | Path, x: torch.Ten
 
 
 def main(argv: list[str] | None = None) -> int:
-    from data.files.format import DatasetError
+    from data.files.errors import DatasetError
     from utils.checkpoint import CheckpointError
     from utils.optional import MissingPackageError
 

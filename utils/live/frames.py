@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from data.files.format import DatasetError
+from data.files.errors import DatasetError
 
 # the sources' defaults, which realtime.py's flags show
 MAX_DT = 1 / 60  # s: the largest depth-RGB time gap of a pair

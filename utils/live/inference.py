@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from data.files.format import DatasetError
+from data.files.errors import DatasetError
 from data.samples.preprocess import PreprocessSpec, preprocess
 from data.samples.transforms import Letterbox
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch

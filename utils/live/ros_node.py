@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from data.capture.ros_client import RosClient, connect, stamp_seconds
-from data.files.format import depth_to_metres
+from data.files.images import depth_to_metres
 from utils.live.frames import CAMERA_TIMEOUT, MAX_DT, Frame, Source
 from utils.live.inference import Detection, percentile_ms
 

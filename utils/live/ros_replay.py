@@ -26,7 +26,7 @@ FRAME_ID = "camera_rgb_optical_frame"  # openni2_launch's frame of registered de
 
 def load_folder(path: str | Path) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
     """(name, raw depth as stored: uint16 mm or float32 m, RGB or None) of every frame of a folder."""
-    from data.files.format import read_raw_array, read_rgb
+    from data.files.images import read_raw_array, read_rgb
     from utils.live.sources import FolderSource
 
     out = []

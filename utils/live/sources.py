@@ -17,7 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from data.files.format import DEPTH_SUFFIXES, DatasetError, depth_to_metres, natural_key, read_raw_array, read_rgb
+from data.files.errors import DatasetError
+from data.files.images import DEPTH_SUFFIXES, depth_to_metres, read_raw_array, read_rgb
+from data.files.layout import natural_key
 from utils.live.frames import DEPTH_SCALE, MAX_DT, Frame, Source, SourceError
 
 SPLIT_DIRS = ("train_dataset", "val_dataset")
@@ -123,7 +125,7 @@ class BagSource(Source):
 # --- cameras -----------------------------------------------------------------------------
 def has_openni2() -> bool:
     """Whether this OpenCV build can open OpenNI2 devices (Xtion, Kinect v1)."""
-    import cv2
+    from data.files.opencv import cv2
 
     try:
         return bool(cv2.videoio_registry.hasBackend(cv2.CAP_OPENNI2))
@@ -144,7 +146,7 @@ class CameraSource(Source):
         self.description = f"camera {name}" + (" (OpenNI2)" if openni else " (depth video)")
         self.name = name
         if openni:
-            import cv2
+            from data.files.opencv import cv2
 
             focal = float(cap.get(cv2.CAP_PROP_OPENNI_FOCAL_LENGTH) or 0)
             if focal > 0:
@@ -153,7 +155,7 @@ class CameraSource(Source):
     @classmethod
     def open(cls, target: str, depth_scale: float = DEPTH_SCALE) -> CameraSource:
         """``target`` is a device number (OpenNI2) or a video file path."""
-        import cv2
+        from data.files.opencv import cv2
 
         if target.isdigit():
             if not has_openni2():
@@ -172,7 +174,7 @@ class CameraSource(Source):
         return cls(cap, False, target, depth_scale)
 
     def __iter__(self) -> Iterator[Frame]:
-        import cv2
+        from data.files.opencv import cv2
 
         i = 0
         while True:

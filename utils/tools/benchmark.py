@@ -333,7 +333,9 @@ def bench_conv_peak(args, rows: list[Row]) -> None:
 
 def _loader_dataset(root: Path, n: int) -> Path:
     """Towel-like samples (data/synthetic/tiny.py) at the real crop size; corners outside the frame redrawn."""
-    from data.files.format import CROP_SHAPE, write_corners_csv, write_depth_tif
+    from data.files.crop import CROP_SHAPE
+    from data.files.images import write_depth_tif
+    from data.files.labels import write_corners_csv
     from data.synthetic.tiny import make_sample
 
     rng = np.random.default_rng(0)

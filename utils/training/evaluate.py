@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from data.files.format import atomic_write_bytes
+from data.files.atomic import atomic_write_bytes
 from data.samples.dataset import CornerDataset
 from utils.builders import data_config, load_for_inference, make_dataset, make_loader
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
@@ -21,7 +21,7 @@ from utils.visualize import heatmap_to_image_frame, output_panel
 
 def save_pictures(ds, result, out_dir: str, split: str) -> int:
     """Write ``out_dir/imageN.png`` (depth | output | RGB with top-4 peaks) for every sample."""
-    import cv2
+    from data.files.opencv import cv2
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -31,7 +31,7 @@ def save_pictures(ds, result, out_dir: str, split: str) -> int:
         depth01, corners, rgb = p.depth01, p.corners, p.rgb
         if ds.cfg.depth and f.rgb is not None:
             try:
-                from data.files.format import read_rgb
+                from data.files.images import read_rgb
 
                 rgb = read_rgb(f.rgb, ds.cfg.crop)
             except Exception as e:  # a broken RGB must not stop the pictures

@@ -14,14 +14,10 @@ from hypothesis import strategies as st
 from data.capture import annotate, annotate_accuracy
 from data.capture.annotate import DEFAULT_COLORS, annotate_rgb, default_colors, estimate_table, load_colors
 from data.capture.annotate_accuracy import TABLES, measure_tables
-from data.files.format import (
-    COLORS,
-    DEFAULT_CROP,
-    DatasetError,
-    read_corners_csv,
-    write_corners_csv,
-    write_rgb_png,
-)
+from data.files.crop import DEFAULT_CROP
+from data.files.errors import DatasetError
+from data.files.images import write_rgb_png
+from data.files.labels import COLORS, read_corners_csv, write_corners_csv
 from tests.helpers.scenes import TAPE_RGB, draw_scene
 
 

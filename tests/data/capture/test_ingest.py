@@ -18,15 +18,10 @@ from data.capture.rosbag import (
     iter_bag_frames,
     read_camera_info,
 )
-from data.files.format import (
-    DEFAULT_CROP,
-    DatasetError,
-    read_corners_csv,
-    read_raw_array,
-    read_rgb,
-    write_depth_tif,
-    write_rgb_png,
-)
+from data.files.crop import DEFAULT_CROP
+from data.files.errors import DatasetError
+from data.files.images import read_raw_array, read_rgb, write_depth_tif, write_rgb_png
+from data.files.labels import read_corners_csv
 from tests.helpers.bags import frame, make_msg, scenario, write_bag
 
 

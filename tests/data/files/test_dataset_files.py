@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data.files.format import DatasetError, dataset_fingerprint, fingerprint_manifest, write_depth_tif
-from data.samples.dataset import list_samples
+from data.files.errors import DatasetError
+from data.files.images import write_depth_tif
+from data.files.layout import dataset_fingerprint, fingerprint_manifest, list_samples
 from data.synthetic.generate import GenParams, generate
 from data.synthetic.tiny import write_dataset
 from tests.helpers.cli import ROOT
@@ -72,10 +73,10 @@ def test_fingerprint_ignores_what_is_not_a_sample_file(tmp_path):
 
 def test_fingerprint_cli_one_line_and_errors(tmp_path):
     root = write_dataset(tmp_path / "d", n_train=1, n_val=1, seed=4)
-    ok = subprocess.run([sys.executable, "-m", "data.files.format", "--fingerprint", str(root)], cwd=ROOT,
+    ok = subprocess.run([sys.executable, "-m", "data.files.layout", "--fingerprint", str(root)], cwd=ROOT,
                         capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0 and ok.stdout == dataset_fingerprint(root) + "\n", ok.stderr
-    bad = subprocess.run([sys.executable, "-m", "data.files.format", "--fingerprint", str(tmp_path / "nope")], cwd=ROOT,
+    bad = subprocess.run([sys.executable, "-m", "data.files.layout", "--fingerprint", str(tmp_path / "nope")], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and str(tmp_path / "nope") in bad.stderr, bad.stderr
 

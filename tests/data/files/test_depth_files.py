@@ -2,7 +2,7 @@
 default or with LZW, deflate or PackBits, and 16-bit PNG, load through read_depth to identical arrays.
 
 The runtime requirements have no imagecodecs (80 MB): tifffile then cannot decode LZW, PackBits or the
-floating-point predictor, and data/files/format.py decodes those with OpenCV's libtiff. Both paths are tested:
+floating-point predictor, and data/files/images.py decodes those with OpenCV's libtiff. Both paths are tested:
 in this process (with whatever tifffile can do here) and in a child where imagecodecs cannot be imported.
 """
 
@@ -21,7 +21,9 @@ import pytest
 import tifffile
 from PIL import Image
 
-from data.files.format import FRAME_SHAPE, DatasetError, _read_tiff_libtiff, read_depth, read_raw_array
+from data.files.crop import FRAME_SHAPE
+from data.files.errors import DatasetError
+from data.files.images import _read_tiff_libtiff, read_depth, read_raw_array
 from tests.helpers.cli import ROOT
 
 
@@ -145,7 +147,8 @@ CHILD = """
 import json, sys
 sys.modules["imagecodecs"] = None  # as after `pip install -r requirements.txt`: no imagecodecs
 import numpy as np, tifffile
-from data.files.format import DatasetError, read_depth
+from data.files.errors import DatasetError
+from data.files.images import read_depth
 assert 5 not in tifffile.TIFF.DECOMPRESSORS, "tifffile decodes LZW: imagecodecs was imported"
 files = json.loads(sys.argv[1])
 bad = []

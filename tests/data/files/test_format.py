@@ -2,24 +2,20 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import tifffile
 from PIL import Image
 
-from data.files.format import (
-    CROP_SHAPE,
-    DEFAULT_CROP,
-    CropBox,
-    DatasetError,
-    crop_frame,
-    format_corners_csv,
-    natural_key,
-    parse_corners_csv,
-    read_corners_csv,
-    read_depth,
-    read_rgb,
-)
+from data.files.crop import CROP_SHAPE, DEFAULT_CROP, CropBox, crop_frame
+from data.files.errors import DatasetError
+from data.files.images import read_depth, read_rgb
+from data.files.labels import format_corners_csv, parse_corners_csv, read_corners_csv
+from data.files.layout import natural_key
+from tests.helpers.cli import ROOT
 
 
 def test_csv_any_order_fixed_output_order():
@@ -161,3 +157,15 @@ def test_read_rgb_crops_full_frames(tmp_path):
     Image.fromarray(rgb).save(tmp_path / "i.png")
     out = read_rgb(tmp_path / "i.png")
     assert out.shape == (304, 496, 3) and tuple(out[0, 0]) == (255, 0, 0)
+
+
+def test_reading_labels_does_not_load_opencv(tmp_path):
+    """OpenCV (and its thread pool) is loaded where images are decoded, not by importing data or a label parser:
+    a fresh interpreter reads a CSV and lists a split, and cv2 is still not imported."""
+    (tmp_path / "image1.csv").write_text("red,1,2\ngreen,3,4\nyellow,5,6\nblue,7,8\n")
+    code = ("import sys, data, data.files.labels, data.files.layout; "
+            f"names, _ = data.files.labels.read_corners_csv({str(tmp_path / 'image1.csv')!r}); "
+            f"samples = data.files.layout.list_samples({str(tmp_path)!r}); "
+            "print(names, len(samples), 'cv2' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    assert out.split("\n")[0] == "['red', 'green', 'yellow', 'blue'] 1 False"

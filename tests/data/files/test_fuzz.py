@@ -22,15 +22,10 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from data.files.format import (
-    COLORS,
-    CROP_SHAPE,
-    DatasetError,
-    read_corners_csv,
-    read_depth,
-    read_raw_array,
-    read_rgb,
-)
+from data.files.crop import CROP_SHAPE
+from data.files.errors import DatasetError
+from data.files.images import read_depth, read_raw_array, read_rgb
+from data.files.labels import COLORS, read_corners_csv
 from tests.helpers.headers import tiff_header
 from utils.checkpoint import CheckpointError, read_checkpoint
 

@@ -11,18 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from data.files.format import (
-    COLORS,
-    DatasetError,
-    corner_names,
-    read_corners_csv,
-    read_raw_array,
-    read_rgb,
-    write_rgb_png,
-)
+from data.files.errors import DatasetError
+from data.files.images import read_raw_array, read_rgb, write_rgb_png
+from data.files.labels import COLORS, corner_names, read_corners_csv
+from data.files.layout import list_samples
 from data.interop import convert
 from data.interop.coco import read_coco
-from data.samples.dataset import list_samples
 
 SRC_SHAPE = (120, 160)  # full-resolution frame of the tiny ViCoS tree
 OUT_SIZE = (60, 80)  # --size: exactly half, so expected points are easy to state

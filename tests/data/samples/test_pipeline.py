@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 from PIL import Image, ImageFilter
 
-from data.files.format import CROP_SHAPE, DEFAULT_CROP, DatasetError, write_corners_csv, write_depth_tif
+from data.files.crop import CROP_SHAPE, DEFAULT_CROP
+from data.files.errors import DatasetError
+from data.files.images import write_depth_tif
+from data.files.labels import write_corners_csv
+from data.files.layout import list_samples
 from data.samples import transforms as T
 from data.samples.channels import dec_channels, make_channels
-from data.samples.dataset import CornerDataset, DataConfig, augment, list_samples
+from data.samples.dataset import CornerDataset, DataConfig, augment
 from data.samples.targets import gaussian_heatmap
 from data.synthetic.tiny import write_dataset
 

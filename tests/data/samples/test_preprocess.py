@@ -6,15 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from data.files.format import (
-    DEFAULT_CROP,
-    FRAME_SHAPE,
-    read_depth,
-    read_rgb,
-    write_corners_csv,
-    write_depth_tif,
-    write_rgb_png,
-)
+from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
+from data.files.images import read_depth, read_rgb, write_depth_tif, write_rgb_png
+from data.files.labels import write_corners_csv
 from data.samples.dataset import CornerDataset, DataConfig
 from data.samples.preprocess import PreprocessSpec, preprocess
 from data.synthetic.tiny import make_sample

@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data.files.format import DEFAULT_CROP, read_corners_csv, read_depth, read_raw_array, read_rgb
+from data.files.crop import DEFAULT_CROP
+from data.files.images import read_depth, read_raw_array, read_rgb
+from data.files.labels import read_corners_csv
 from data.synthetic.generate import GenParams, generate, generate_sample, labels_from_render
 from data.synthetic.procedural import make_state, tuck_corner
 from data.synthetic.render import Camera, render
@@ -110,7 +112,7 @@ def test_corner_folded_under_is_invisible(tmp_path):
     labels, counts = labels_from_render(render(cloth, cam).tape, 6)
     assert np.isnan(labels[2]).all() and counts[2] < 6
     assert np.isfinite(labels[[0, 1, 3]]).all()
-    from data.files.format import write_corners_csv
+    from data.files.labels import write_corners_csv
 
     write_corners_csv(tmp_path / "a.csv", labels)
     assert "yellow,0,0" in (tmp_path / "a.csv").read_text()

@@ -8,7 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from data.files.format import DEFAULT_CROP, DatasetError, read_corners_csv
+from data.files.crop import DEFAULT_CROP
+from data.files.errors import DatasetError
+from data.files.labels import read_corners_csv
 from data.samples.dataset import augment, normalise_depth, table_plane_inverse
 from data.synthetic.generate import GenParams, generate, generate_sample
 from data.synthetic.mix import mix

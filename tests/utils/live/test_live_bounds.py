@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from data.files.format import DEFAULT_CROP, FRAME_SHAPE
+from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
 from data.samples.targets import gaussian_heatmap
 from data.samples.transforms import letterbox_geometry
 from utils.live.inference import CornerDetector, InputSpec, window_median_depth

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 import realtime
-from data.files.format import DEFAULT_CROP, FRAME_SHAPE, read_depth, write_depth_tif, write_rgb_png
+from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
+from data.files.images import read_depth, write_depth_tif, write_rgb_png
 from data.samples.dataset import CornerDataset, DataConfig
 from data.samples.targets import gaussian_heatmap
 from data.synthetic.tiny import write_dataset

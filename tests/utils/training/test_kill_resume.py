@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from data.files.format import KILL_AT_WRITE_ENV
+from data.files.atomic import KILL_AT_WRITE_ENV
 from data.synthetic.tiny import write_dataset
 from tests.helpers.cli import ENV, ROOT, TINY
 from utils.checkpoint import read_checkpoint
@@ -180,7 +180,7 @@ def test_killed_runs_resume_bit_exact(tmp_path, sigint_reaches_children):
 
 def test_kill_hook_dies_in_the_nth_write_and_leaves_the_target_alone(tmp_path):
     """The hook itself: the 2nd write dies with half of its data in the temp file; the 1st is complete."""
-    code = ("import sys; from data.files.format import atomic_write_bytes as w; "
+    code = ("import sys; from data.files.atomic import atomic_write_bytes as w; "
             "w(sys.argv[1] + '/a', b'first'); w(sys.argv[1] + '/b', b'0123456789'); print('not reached')")
     p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env={**ENV, KILL_AT_WRITE_ENV: "2"},
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
