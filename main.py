@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import sys
 
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 from utils.checkpoint import CheckpointError
 from utils.config import ConfigError, parse_config
 
 EXIT_BAD_INPUT = 2
+# input the user can fix, told from bugs by type: a flag, a dataset or checkpoint file, a training that diverged
+# (FloatingPointError names the fix), a file the system refuses
+USER_ERRORS = (UserError, DatasetError, CheckpointError, FloatingPointError, OSError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -26,10 +29,8 @@ def main(argv: list[str] | None = None) -> int:
             from utils.training.evaluate import run_evaluation
 
             run_evaluation(cfg, given)
-    except (DatasetError, CheckpointError, FloatingPointError, RuntimeError, OSError, ValueError) as e:
+    except USER_ERRORS as e:
         if cfg.run.debug:
-            raise
-        if isinstance(e, (RuntimeError, ValueError)) and not isinstance(e, ConfigError) and not _is_user_error(e):
             raise
         print(f"error: {one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -46,11 +47,6 @@ def one_line(e: BaseException) -> str:
         last = msg.strip().splitlines()[-1]
         msg = last.split(": ", 1)[1] if ": " in last and "Error" in last.split(": ", 1)[0] else last
     return " ".join(msg.split())
-
-
-def _is_user_error(e: RuntimeError) -> bool:
-    msg = str(e)
-    return msg.startswith("--") or "requested but no CUDA" in msg
 
 
 if __name__ == "__main__":

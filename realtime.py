@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 from utils.checkpoint import CheckpointError
 from utils.config import Parser
 from utils.heatmaps.peaks import MIN_DISTANCE
@@ -223,9 +223,9 @@ def check_args(args: argparse.Namespace) -> None:
     for name, ok, what in rules:
         v = getattr(args, name)
         if isinstance(v, float) and not math.isfinite(v):
-            raise ValueError(f"--{name} {v}: must be a finite number")
+            raise UserError(f"--{name} {v}: must be a finite number")
         if not ok:
-            raise ValueError(f"--{name} {v}: {what}")
+            raise UserError(f"--{name} {v}: {what}")
 
 
 class StopSignal:
@@ -267,9 +267,9 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
     intr = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     check_args(args)
     if args.publish and args.source != "ros":
-        raise ValueError("--publish needs --source ros (it publishes into a running ROS system)")
+        raise UserError("--publish needs --source ros (it publishes into a running ROS system)")
     if args.display == "on" and not display_available():
-        raise ValueError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
+        raise UserError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
                          "use --video FILE.mp4 or --frames DIR")
     kw = {"threshold": args.threshold, "max_corners": args.max_corners, "min_distance": args.min_distance,
           "window": args.window}
@@ -364,11 +364,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run(args)
     except (DatasetError, CheckpointError, ValueError, OSError, MissingPackageError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except RuntimeError as e:  # pick_device / resolve_precision word their user errors with the flag
-        if not (str(e).startswith("--") or "requested but no CUDA" in str(e)):
-            raise
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

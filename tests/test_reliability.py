@@ -312,3 +312,27 @@ def test_one_line_of_worker_error():
     msg = ("Caught DatasetError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
            '  File "x.py", line 1, in f\ndata.format.DatasetError: /d/image3.tif: file is empty\n')
     assert cli.one_line(RuntimeError(msg)) == "/d/image3.tif: file is empty"
+
+
+def test_evaluation_without_checkpoint_is_one_line_exit_2(capsys):
+    assert cli.main(["--train", "False"]) == 2
+    assert capsys.readouterr().err == ("error: --train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)"
+                                       "\n")
+
+
+def test_main_tells_user_errors_from_bugs_by_type(monkeypatch, capsys):
+    """A ValueError worded like a flag error is still a bug (its traceback shows); a UserError is one line."""
+    import utils.training.evaluate as evaluate
+    from data.files.errors import UserError
+
+    def fail(exc):
+        def run(*args, **kwargs):
+            raise exc
+        return run
+
+    monkeypatch.setattr(evaluate, "run_evaluation", fail(ValueError("--crop looks like a user error")))
+    with pytest.raises(ValueError, match="looks like"):
+        cli.main(["--train", "False"])
+    monkeypatch.setattr(evaluate, "run_evaluation", fail(UserError("--crop is a user error")))
+    assert cli.main(["--train", "False"]) == 2
+    assert capsys.readouterr().err == "error: --crop is a user error\n"

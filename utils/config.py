@@ -16,6 +16,7 @@ import os
 from dataclasses import asdict, dataclass, field, fields
 
 from data.files.crop import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
+from data.files.errors import UserError
 from data.samples.targets import SIGMA
 from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD
 from utils.metrics.f1 import F1_PX
@@ -224,7 +225,7 @@ def str2bool(v: str | bool) -> bool:
     raise argparse.ArgumentTypeError(f"expected a boolean (True/False/yes/no/1/0), got {v!r}")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A flag is unknown, malformed or out of range; the message is one line and names the flag."""
 
 

@@ -7,13 +7,19 @@ from functools import lru_cache
 
 import torch
 
+from data.files.errors import UserError
+
+
+class DeviceError(UserError, RuntimeError):
+    """A device, precision or compile flag this machine cannot honour (a RuntimeError, as torch's own are)."""
+
 
 def pick_device(name: str) -> torch.device:
     """``auto`` picks CUDA when present; asking for CUDA without one is an error."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda was requested but no CUDA device is available")
+        raise DeviceError("--device cuda was requested but no CUDA device is available")
     return torch.device(name)
 
 
@@ -32,7 +38,7 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     """Turn ``auto`` into the fastest precision the hardware supports."""
     if precision != "auto":
         if precision == "fp16" and device.type == "cpu":
-            raise RuntimeError("--precision fp16 is for CUDA; use bf16 or fp32 on the CPU")
+            raise DeviceError("--precision fp16 is for CUDA; use bf16 or fp32 on the CPU")
         return precision
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
@@ -96,8 +102,8 @@ def compiled_inference(model: torch.nn.Module, precision: str, device: torch.dev
             try:
                 out = compiled(x, **kw)
             except Exception as e:  # inductor's errors (no C++ compiler, unsupported op) are many types
-                raise RuntimeError(f"--compile: torch.compile failed ({type(e).__name__}: {str(e)[:300]}); "
-                                   f"on CPU it needs a C++ compiler (gcc or clang); run without --compile") from e
+                raise DeviceError(f"--compile: torch.compile failed ({type(e).__name__}: {str(e)[:300]}); "
+                                  f"on CPU it needs a C++ compiler (gcc or clang); run without --compile") from e
             compiled_once.append(True)
             return out
 

@@ -20,7 +20,7 @@ import numpy as np
 from data.capture.annotate import annotate_rgb, draw_preview, load_colors
 from data.capture.rosbag import choose_topics, iter_bag_frames, open_reader
 from data.files.crop import DEFAULT_CROP, FRAME_SHAPE, CropBox, crop_frame
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 from data.files.images import DEPTH_SUFFIXES, depth_to_metres, read_raw_array, read_rgb, write_depth_tif, write_rgb_png
 from data.files.labels import COLORS, read_corners_csv, write_corners_csv
 from data.files.layout import natural_key
@@ -148,7 +148,7 @@ def ingest(captures: Iterator[Capture], out: Path, split: float = 0.8, start: in
            preview: bool = False) -> dict[str, int]:
     """Crop, annotate and write every capture; return counts per split and per corners found."""
     if not 0.0 <= split <= 1.0:
-        raise ValueError(f"--split must be in [0, 1], got {split}")
+        raise UserError(f"--split must be in [0, 1], got {split}")
     n = start if start is not None else highest_index(out) + 1
     counts = {SPLITS[0]: 0, SPLITS[1]: 0}
     hist = [0] * (len(COLORS) + 1)
@@ -196,9 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         crop = CropBox.parse(args.crop)
         colors = load_colors(args.colors) if args.colors else None
         if args.start is not None and args.start < 0:
-            raise ValueError("--start must be >= 0")
+            raise UserError("--start must be >= 0")
         if args.every < 1:
-            raise ValueError("--every must be >= 1")
+            raise UserError("--every must be >= 1")
         stats: dict[str, int] = {}
         if is_bag(args.src):
             caps = iter_capture_bag(args.src, args.depth_topic, args.rgb_topic, args.max_dt, args.every, stats)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 
 FRAME_SHAPE = (480, 640)  # Xtion frame, rows x cols
 CANVAS = 495  # side of the report's padded square input
@@ -33,10 +33,10 @@ class CropBox:
             return None
         parts = str(text).split(",")
         if len(parts) != 4 or not all(p.strip().lstrip("-").isdigit() for p in parts):
-            raise ValueError(f"--crop expects top,left,height,width (4 integers), got {text!r}")
+            raise UserError(f"--crop expects top,left,height,width (4 integers), got {text!r}")
         top, left, height, width = (int(p) for p in parts)
         if top < 0 or left < 0 or height <= 0 or width <= 0:
-            raise ValueError(f"--crop values must be non-negative with positive size, got {text!r}")
+            raise UserError(f"--crop values must be non-negative with positive size, got {text!r}")
         return cls(top, left, height, width)
 
     def __str__(self) -> str:

@@ -22,7 +22,7 @@ import numpy as np
 
 from data.files.atomic import atomic_write_bytes
 from data.files.crop import CANVAS
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_depth_tif
 from data.files.labels import COLORS, EXTRA_CORNER, corner_names, format_corners_csv, parse_corners_csv
 from data.files.layout import natural_key
@@ -87,7 +87,7 @@ def parse_size(text: str) -> str | tuple[int, int]:
         return t
     m = re.fullmatch(r"(\d+)\s*[x,]\s*(\d+)", t)
     if not m or int(m.group(1)) < 2 or int(m.group(2)) < 2:
-        raise ValueError(f"--size expects auto, none or HxW (rows x columns, e.g. 279x495), got {text!r}")
+        raise UserError(f"--size expects auto, none or HxW (rows x columns, e.g. 279x495), got {text!r}")
     return int(m.group(1)), int(m.group(2))
 
 
@@ -306,7 +306,7 @@ def assign_splits(samples: list[Sample], split: float | None, split_by: str | No
     """
     ratio = 0.8 if split is None else split
     if not 0.0 <= ratio <= 1.0:
-        raise ValueError(f"--split must be in [0, 1], got {ratio}")
+        raise UserError(f"--split must be in [0, 1], got {ratio}")
     rng = np.random.default_rng(seed)
     if split_by:
         for s in samples:
@@ -317,7 +317,7 @@ def assign_splits(samples: list[Sample], split: float | None, split_by: str | No
         if val_groups:
             unknown = [g for g in val_groups if g not in groups]
             if unknown:
-                raise ValueError(f"--val_groups {', '.join(unknown)}: no such {split_by} "
+                raise UserError(f"--val_groups {', '.join(unknown)}: no such {split_by} "
                                  f"(there are {', '.join(groups)})")
             held = list(val_groups)
         else:

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from data.files.crop import CANVAS
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 from data.interop.common import (
     Sample,
     Stats,
@@ -51,7 +51,7 @@ def convert(src: Path, src_kind: str, dst_kind: str, out: Path, size: str = "aut
     if not src.exists():
         raise DatasetError(f"{src}: not found")
     if out.resolve() == (src if src.is_dir() else src.parent).resolve():
-        raise ValueError(f"--out {out} is the source folder; write the conversion somewhere else")
+        raise UserError(f"--out {out} is the source folder; write the conversion somewhere else")
     samples = read_source(src_kind, src, category)
     if not samples:
         raise DatasetError(f"{src}: no samples found")
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         groups = [g.strip() for g in args.val_groups.split(",") if g.strip()] if args.val_groups else None
         if groups and not args.split_by:
-            raise ValueError("--val_groups needs --split_by")
+            raise UserError("--val_groups needs --split_by")
         stats = convert(args.src, args.src_kind, args.dst_kind, args.out, args.size, args.split, args.split_by,
                         groups, args.seed, args.force, args.category, progress=not args.no_progress)
     except (DatasetError, ValueError) as e:

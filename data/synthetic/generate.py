@@ -22,6 +22,7 @@ import numpy as np
 
 from data.files.atomic import atomic_write_bytes
 from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
+from data.files.errors import UserError
 from data.files.images import write_depth_tif
 from data.files.labels import COLORS, write_corners_csv
 from data.synthetic.cloth import Cloth, place
@@ -233,15 +234,15 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
         if run_file.is_file():
             old = json.loads(run_file.read_text())
             if old != pdict:
-                raise SystemExit(f"error: {out} holds a run with other parameters; "
-                                 f"rerun with the same flags or use --force")
+                raise UserError(f"{out} holds a run with other parameters; "
+                                f"rerun with the same flags or use --force")
         elif existing:
-            raise SystemExit(f"error: {out} holds a dataset that was not made by this generator's "
-                             f"--resume bookkeeping; use --force to replace it")
+            raise UserError(f"{out} holds a dataset that was not made by this generator's "
+                            f"--resume bookkeeping; use --force to replace it")
     elif existing:
         if not force:
-            raise SystemExit(f"error: {out} already holds a dataset ({', '.join(str(p) for p in existing)}); "
-                             f"use --force to replace it or --resume to complete it")
+            raise UserError(f"{out} already holds a dataset ({', '.join(str(p) for p in existing)}); "
+                            f"use --force to replace it or --resume to complete it")
         for p in existing:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     for sub in ("train_dataset", "val_dataset", f"{STATE_DIR}/samples", f"{STATE_DIR}/partial"):
@@ -354,7 +355,11 @@ def main(argv: list[str] | None = None) -> int:
     params = GenParams(num=a.num, seed=a.seed, engine=a.engine, val_fraction=a.val_fraction,
                        depth_format=a.depth_format, min_tape_px=a.min_tape_px, fx=a.fx, fy=a.fy,
                        cam_height=a.cam_height, physics_timestep=a.physics_timestep, profile=a.profile, wide=wide)
-    generate(a.out, params, workers=a.workers, force=a.force, resume=a.resume, progress=not a.quiet)
+    try:
+        generate(a.out, params, workers=a.workers, force=a.force, resume=a.resume, progress=not a.quiet)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 from data.samples.preprocess import PreprocessSpec, preprocess
 from data.samples.transforms import Letterbox
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
@@ -93,7 +93,7 @@ def parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     except ValueError:
         vals = ()
     if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
-        raise ValueError(f"--intrinsics expects fx,fy,cx,cy (4 numbers, fx and fy > 0), got {text!r}")
+        raise UserError(f"--intrinsics expects fx,fy,cx,cy (4 numbers, fx and fy > 0), got {text!r}")
     return vals  # type: ignore[return-value]
 
 
@@ -269,11 +269,11 @@ class CornerDetector:
             net = torch_network(model, choose_precision(precision, dev), dev, compile=compile)
         elif backend == "onnx":
             if compile:
-                raise ValueError("--compile applies to --backend torch")
+                raise UserError("--compile applies to --backend torch")
             if onnx_path is None:
-                raise ValueError("--backend onnx needs --onnx MODEL.onnx (python -m utils.live.export makes one)")
+                raise UserError("--backend onnx needs --onnx MODEL.onnx (python -m utils.live.export makes one)")
             if precision not in ("auto", "fp32"):
-                raise ValueError(f"--precision {precision} applies to --backend torch; the ONNX model runs in fp32")
+                raise UserError(f"--precision {precision} applies to --backend torch; the ONNX model runs in fp32")
             net = onnx_network(onnx_path, spec)
             dev = torch.device("cpu")
         else:

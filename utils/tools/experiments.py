@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from data.files.errors import UserError
 from utils.config import Config
 from utils.runtime import pick_device, resolve_precision
 
@@ -97,8 +98,8 @@ def merge_rows(old: list[dict], new: list[dict], path: Path | str = "results.jso
     for r in new:
         other = [o["run"] for o in old if o.get("schedule") != r["schedule"] and o["run"] != r["run"]]
         if other:
-            raise SystemExit(f"error: {path} holds runs of another schedule than {r['schedule']!r} "
-                             f"({', '.join(other)}); write this run elsewhere with --out")
+            raise UserError(f"{path} holds runs of another schedule than {r['schedule']!r} "
+                            f"({', '.join(other)}); write this run elsewhere with --out")
     by_name = {r["run"]: r for r in old}
     by_name.update({r["run"]: r for r in new})
     order = [g[0] for g in GRID]
@@ -197,7 +198,11 @@ def main(argv: list[str] | None = None) -> int:
                     [s for s in args.only.split(",") if s] or None, show_progress=not args.quick)
     results_json = out / "results.json"
     if args.only and results_json.is_file():
-        rows = merge_rows(json.loads(results_json.read_text()), rows, results_json)
+        try:
+            rows = merge_rows(json.loads(results_json.read_text()), rows, results_json)
+        except UserError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     results_json.write_text(json.dumps(rows, indent=1))
     table = markdown_table(rows, schedule)
     (out / "results.md").write_text(table)

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from data.files.errors import UserError
 from data.synthetic.seeds import BENCHMARK_SEED_BASE, TRAIN_SEED_LIMIT, benchmark_seed, is_benchmark_seed
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,7 +42,7 @@ GENERATOR_SOURCES = ("synthetic/generate.py", "synthetic/wide.py", "synthetic/se
                      "files/labels.py", "files/images.py", "files/crop.py", "files/atomic.py", "files/layout.py")
 
 
-class BenchmarkError(ValueError):
+class BenchmarkError(UserError):
     """Bad input to the benchmark (flags, checkpoints, folders): reported as one line."""
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from data.files.atomic import atomic_write_bytes
+from data.files.errors import UserError
 from data.samples.dataset import CornerDataset
 from utils.builders import data_config, load_for_inference, make_dataset, make_loader
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
@@ -91,7 +92,7 @@ def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
 def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:
     """Evaluate ``cfg.run.ckpt`` on the validation split (and the training split with --val_data False)."""
     if not cfg.run.ckpt:
-        raise SystemExit("error: --train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)")
+        raise UserError("--train False needs --ckpt PATH (e.g. checkpoints/best_ckpt/model.pth)")
     evaluator = load_evaluator(cfg, given)
     precision = evaluator.precision
     splits = ["val"] if cfg.eval.val_data else ["train", "val"]

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from data.files.crop import DEFAULT_CROP
+from data.files.errors import UserError
 from data.files.images import read_depth, read_raw_array, read_rgb
 from data.files.labels import read_corners_csv
 from data.synthetic.generate import GenParams, generate, generate_sample, labels_from_render
@@ -182,8 +183,18 @@ def test_shadow_and_edges_drop_readings():
 
 def test_refuses_existing_dataset(small_dataset):
     before = _files(small_dataset)
-    with pytest.raises(SystemExit):
+    with pytest.raises(UserError, match="already holds a dataset"):
         generate(small_dataset, _params(), progress=False)
+    assert _files(small_dataset) == before
+
+
+def test_cli_refuses_existing_dataset_in_one_line_exit_2(small_dataset, capsys):
+    from data.synthetic.generate import main
+
+    before = _files(small_dataset)
+    assert main(["--out", str(small_dataset), "--num", "1", "--engine", "procedural", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {small_dataset} already holds a dataset") and err.count("\n") == 1
     assert _files(small_dataset) == before
 
 

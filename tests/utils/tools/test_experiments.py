@@ -7,6 +7,7 @@ import json
 
 import pytest
 
+from data.files.errors import UserError
 from data.synthetic.tiny import write_dataset
 from utils.tools.experiments import GRID, main
 
@@ -46,5 +47,5 @@ def test_merge_refuses_rows_of_another_schedule():
 
     old = [{"run": "dec", "schedule": "cpu"}, {"run": "depth", "schedule": "cpu"}]
     assert [r["run"] for r in merge_rows(old, [{"run": "dec", "schedule": "cpu", "x": 1}])] == ["dec", "depth"]
-    with pytest.raises(SystemExit, match=r"results.json holds runs of another schedule than 'quick' \(depth\)"):
+    with pytest.raises(UserError, match=r"results.json holds runs of another schedule than 'quick' \(depth\)"):
         merge_rows(old, [{"run": "dec", "schedule": "quick"}], "results.json")
