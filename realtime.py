@@ -121,7 +121,7 @@ def _circles(img: np.ndarray, det: Detection, color: tuple[int, int, int]) -> No
         cv2.circle(img, (int(round(c.crop_rc[1])), int(round(c.crop_rc[0]))), 8, color, 2)
 
 
-def render(det: Detection, other: Detection | None = None, caption: str = "") -> np.ndarray:
+def draw_detection(det: Detection, other: Detection | None = None, caption: str = "") -> np.ndarray:
     """heatmap | RGB (or depth) with corners. With ``other``: heatmaps in red/green, circles likewise."""
     from data.files.opencv import cv2
     from utils.visualize import afmhot, draw_peaks
@@ -302,7 +302,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
 
             publisher = DetectionPublisher(client, {"poses": args.poses_topic, "json": args.json_topic,
                                                     "markers": args.markers_topic, "image": args.image_topic},
-                                           render=lambda d, caption: render(d, None, caption))
+                                           render=lambda d, caption: draw_detection(d, None, caption))
     window = args.display == "on" or (args.display == "auto" and display_available())
     outs = Outputs(window, args.video, args.video_fps, args.frames)
     jsonl = open(args.jsonl, "w", encoding="utf-8") if args.jsonl else sys.stdout  # noqa: SIM115
@@ -335,7 +335,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
             jsonl.flush()
             n += 1
             if outs.wanted:
-                if not outs.put(render(res, res_b, caption)):
+                if not outs.put(draw_detection(res, res_b, caption)):
                     break
     except KeyboardInterrupt:
         interrupted = True

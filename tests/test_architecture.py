@@ -175,8 +175,8 @@ def test_layer_rule_sees_upward_and_sideways_arrows():
         return group_of(a) != group_of(b) and RANK[group_of(b)] >= RANK[group_of(a)]
 
     assert arrows("data.samples.dataset", "utils.heatmaps.peaks")  # upward
-    assert arrows("utils.live.inference", "utils.training.engine")  # sideways: siblings
-    assert not arrows("utils.tools.soak", "utils.training.train")  # downward
+    assert arrows("utils.live.inference", "utils.training.epoch")  # sideways: siblings
+    assert not arrows("utils.tools.memory_soak", "utils.training.train")  # downward
     assert not arrows("data.synthetic.generate", "data.synthetic.render")  # inside one folder
 
 

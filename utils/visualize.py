@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from data.files.opencv import cv2
-from data.samples.transforms import Letterbox
+from data.samples.letterbox import Letterbox
 
 PEAK_COLORS = ((255, 0, 0), (0, 255, 0), (255, 255, 0), (0, 128, 255))  # rank 1..4, RGB
 

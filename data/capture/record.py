@@ -43,7 +43,7 @@ def next_index(out: Path) -> int:
     return max(ns, default=-1) + 1
 
 
-def _stamp(msg: Any) -> float:
+def _header_time(msg: Any) -> float:
     from data.capture.ros_client import stamp_seconds
 
     return stamp_seconds(msg.header.stamp)
@@ -87,7 +87,7 @@ class CaptureSession:
             dmsg, cmsg = self.depth, self.rgb
         if dmsg is None or cmsg is None:
             return "no frames yet on " + ("depth" if dmsg is None else "RGB") + " topic; not saved"
-        dt = abs(_stamp(dmsg) - _stamp(cmsg))
+        dt = abs(_header_time(dmsg) - _header_time(cmsg))
         if dt > self.max_dt:
             return f"depth and RGB are {dt * 1000:.1f} ms apart (> {self.max_dt * 1000:.1f} ms); not saved, retry"
         raw = decode_image(dmsg)

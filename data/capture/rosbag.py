@@ -96,7 +96,7 @@ def open_reader(path: str | Path) -> Any:
     return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
 
 
-def _stamp(msg: Any, bag_ns: int) -> float:
+def _sensor_or_bag_time(msg: Any, bag_ns: int) -> float:
     """Header stamp in seconds (sensor time, what synchronises cameras); bag time if unset."""
     try:
         st = msg.header.stamp
@@ -191,7 +191,7 @@ def iter_bag_frames(path: str | Path, depth_topic: str | None = None, rgb_topic:
 
         for conn, bag_ns, data in reader.messages(connections=conns):
             msg = reader.deserialize(data, conn.msgtype)
-            t = _stamp(msg, bag_ns)
+            t = _sensor_or_bag_time(msg, bag_ns)
             if conn.topic == dtopic:
                 st["depth"] += 1
                 if ctopic is None:

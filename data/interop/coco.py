@@ -22,7 +22,7 @@ from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_d
 from data.files.labels import COLORS, read_json_object
 from data.interop.common import (
     SPLITS,
-    Prepared,
+    ResizedSample,
     Sample,
     Stats,
     _progress,
@@ -32,8 +32,8 @@ from data.interop.common import (
     pad_names,
     plan_names,
     positional_names,
-    prepare,
     refuse_overwrite,
+    resize_sample,
     write_png,
     write_sources,
 )
@@ -183,7 +183,7 @@ def _flat(pts: np.ndarray, visible: np.ndarray) -> list[float]:
     return out
 
 
-def annotation(prep: Prepared, source: str, n_kp: int, image_id: int) -> dict:
+def annotation(prep: ResizedSample, source: str, n_kp: int, image_id: int) -> dict:
     """One COCO annotation (the whole towel) of a prepared sample, padded to ``n_kp`` keypoints."""
     inside = prep.in_frame
     pad = n_kp - len(prep.names)
@@ -218,7 +218,7 @@ def write_coco(samples: list[Sample], out: Path, size, splits: list[str], force:
                  "images": [], "annotations": []} for sp in SPLITS}
     stats, rows, t0 = Stats(), [], time.perf_counter()
     for i, (s, name, sp) in enumerate(_progress(zip(samples, names, splits), len(samples), progress, "convert")):
-        prep = prepare(s, size)
+        prep = resize_sample(s, size)
         prep.names, prep.corners, prep.directions = pad_names(prep.names, prep.corners, prep.directions)
         if prep.names != kp_names[:len(prep.names)]:
             raise DatasetError(f"{s.source}: corner names {prep.names} do not follow the label order "

@@ -50,7 +50,7 @@ class Sample:
 
 
 @dataclass
-class Prepared:
+class ResizedSample:
     """A sample resized to its output frame."""
 
     depth: np.ndarray | None
@@ -139,7 +139,7 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
     atomic_write_bytes(path, buf.tobytes())
 
 
-def prepare(sample: Sample, size: str | tuple[int, int]) -> Prepared:
+def resize_sample(sample: Sample, size: str | tuple[int, int]) -> ResizedSample:
     """Load a sample and resize it and its points to the output frame."""
     depth, rgb = sample.load()
     if depth is None and rgb is None:
@@ -151,7 +151,7 @@ def prepare(sample: Sample, size: str | tuple[int, int]) -> Prepared:
     corners = scale_points(sample.corners, frame, out)
     directions = scale_points(sample.directions, frame, out)
     scale = (sample.scale[0] * out[0] / frame[0], sample.scale[1] * out[1] / frame[1])
-    return Prepared(resize_depth(depth, out) if depth is not None else None,
+    return ResizedSample(resize_depth(depth, out) if depth is not None else None,
                     resize_rgb(rgb, out) if rgb is not None else None,
                     list(sample.names), corners, directions, (int(out[0]), int(out[1])), scale)
 
@@ -186,7 +186,7 @@ def _pt(p: np.ndarray) -> list[float] | None:
     return [float(p[0]), float(p[1])] if np.isfinite(p).all() else None
 
 
-def make_sidecar(source: str, prep: Prepared) -> dict:
+def make_sidecar(source: str, prep: ResizedSample) -> dict:
     """The ``imageN.json`` next to a sample: what the CSV cannot hold, in (row, col) output pixels."""
     inside = prep.in_frame
     return {
@@ -382,7 +382,7 @@ class Stats:
     held_out: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
-    def add(self, split: str, prep: Prepared) -> None:
+    def add(self, split: str, prep: ResizedSample) -> None:
         self.counts[split] += 1
         known = np.isfinite(prep.corners).all(axis=1)
         self.corners += int(known.sum())
@@ -421,7 +421,7 @@ def write_report(samples: list[Sample], out: Path, size, splits: list[str], forc
               f"convert into an empty --out to avoid mixing", file=sys.stderr)
     stats, rows, t0 = Stats(), [], time.perf_counter()
     for s, name, sp in _progress(zip(samples, names, splits), len(samples), progress, "convert"):
-        prep = prepare(s, size)
+        prep = resize_sample(s, size)
         prep.names, prep.corners, prep.directions = pad_names(prep.names, prep.corners, prep.directions)
         d = folders[sp]
         for suf in (".tif", ".png"):

@@ -23,7 +23,7 @@ import torch
 from data.files.crop import CANVAS, CropBox, crop_frame
 from data.files.errors import DatasetError
 from data.samples.channels import input_channels, make_channels
-from data.samples.transforms import Letterbox, letterbox, letterbox_geometry, trim_excess
+from data.samples.letterbox import Letterbox, letterbox, letterbox_geometry, trim_excess
 
 Augment = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]  # (image, corners) -> same
 NO_CORNERS = np.zeros((0, 2))

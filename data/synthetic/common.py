@@ -35,16 +35,16 @@ def labels_from_render(tape: np.ndarray, min_px: int, crop=DEFAULT_CROP) -> tupl
     return pts, counts
 
 
-def _round(obj):
+def round_floats(obj):
     """Round floats in a nested structure so meta.json is compact and stable."""
     if isinstance(obj, float):
         return round(obj, 6)
     if isinstance(obj, dict):
-        return {k: _round(v) for k, v in obj.items()}
+        return {k: round_floats(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_round(v) for v in obj]
+        return [round_floats(v) for v in obj]
     if isinstance(obj, np.generic):
-        return _round(obj.item())
+        return round_floats(obj.item())
     return obj
 
 

@@ -26,7 +26,7 @@ from data.files.errors import UserError
 from data.files.images import write_depth_tif
 from data.files.labels import COLORS, write_corners_csv
 from data.synthetic.cloth import Cloth, place
-from data.synthetic.common import _low_sat_colour, _round, corner_records, labels_from_render
+from data.synthetic.common import _low_sat_colour, corner_records, labels_from_render, round_floats
 from data.synthetic.render import Camera, render, shade_rgb
 from data.synthetic.sensor import SensorParams, apply_sensor
 
@@ -146,7 +146,7 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
     meta = {
         "index": index,
         "attempt": attempt,
-        "state": _round(cloth.info),
+        "state": round_floats(cloth.info),
         "towel": {"length": round(length, 6), "width": round(width, 6), "tape": round(tape, 6),
                   "grid": list(cloth.grid), "yaw": round(yaw, 6), "tape_back": list(cloth.tape_back),
                   "centre_xy": [round(float(v), 6) for v in centre_xy]},

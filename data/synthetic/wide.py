@@ -161,7 +161,7 @@ def _second_cloth(cam: Camera, towel_xy: np.ndarray, towel_r: float, rng: np.ran
 
 def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> tuple[dict, dict]:
     """One draw of the wide profile: arrays (depth, rgb, labels, render, cloth, camera) and the meta record."""
-    from data.synthetic.common import _low_sat_colour, _round, corner_records, labels_from_render
+    from data.synthetic.common import _low_sat_colour, corner_records, labels_from_render, round_floats
     from data.synthetic.sensor import apply_family, family_params
 
     w = WideParams.from_overrides(params.wide)
@@ -231,13 +231,13 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
         "index": index,
         "attempt": attempt,
         "profile": "wide",
-        "state": _round(cloth.info),
+        "state": round_floats(cloth.info),
         "towel": {"length": round(length, 6), "width": round(width, 6), "tape": round(tape, 6),
                   "thickness": round(thickness, 6), "wrinkle_scale": round(wrinkle, 6),
                   "grid": list(cloth.grid), "yaw": round(yaw, 6), "tape_back": list(cloth.tape_back),
                   "centre_xy": [round(float(v), 6) for v in centre_xy], "apparent_px": round(apparent, 3)},
         "camera": cam.to_dict(),
-        "wide": {"camera": cam_rec, "sensor": {"family": family, "params": _round(sensor.to_dict())},
+        "wide": {"camera": cam_rec, "sensor": {"family": family, "params": round_floats(sensor.to_dict())},
                  "table": table.to_dict(), "clutter": [m.info for m in clutter], "second_cloth": other_rec},
         "factors": {"height": cam_rec["height"], "tilt_deg": cam_rec["tilt_deg"], "fx": cam_rec["fx"],
                     "sensor": family, "size": round(length, 6), "engine": params.engine,

@@ -105,7 +105,7 @@ def test_shipped_model_fast_path_over_the_validation_split() -> None:
     from utils.config import Config
     from utils.metrics.f1 import f1_at
     from utils.metrics.report import score_image, summarize
-    from utils.training.engine import EvalSettings, peaks_in_image_frame
+    from utils.training.epoch import EvalSettings, peaks_in_image_frame
 
     cfg = Config.of(data_dir=str(DATA))
     model, _ = load_for_inference(str(SHIPPED), cfg, set())

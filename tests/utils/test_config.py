@@ -49,7 +49,7 @@ def test_help_is_grouped_by_section():
 def test_one_default_per_constant():
     from utils.heatmaps.peaks import find_peaks
     from utils.live.inference import CornerDetector
-    from utils.training.engine import EvalSettings
+    from utils.training.epoch import EvalSettings
 
     md = FLAGS["min_distance"][1].default
     assert EvalSettings().min_distance == md

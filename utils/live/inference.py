@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from data.files.errors import DatasetError, UserError
+from data.samples.letterbox import Letterbox
 from data.samples.preprocess import PreprocessSpec, preprocess
-from data.samples.transforms import Letterbox
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
 
 # OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
@@ -59,7 +59,7 @@ class Corner:
     xyz_m: tuple[float, float, float] | None
 
     def as_dict(self) -> dict:
-        r = _round
+        r = _round_to
         return {"score": r(self.score, 4), "crop_rc": [r(v, 2) for v in self.crop_rc],
                 "frame_rc": [r(v, 2) for v in self.frame_rc],
                 "depth_m": None if self.depth_m is None else r(self.depth_m, 4),
@@ -80,7 +80,7 @@ class Detection:
         return heatmap_to_image_frame(self.heat.cpu().numpy(), self.prepared.geom, self.prepared.depth_m.shape)
 
 
-def _round(v: float, nd: int) -> float:
+def _round_to(v: float, nd: int) -> float:
     return float(round(float(v), nd))
 
 
@@ -133,7 +133,7 @@ def backproject(frame_rc: Sequence[float], z: float, intrinsics: Sequence[float]
 
 def detection_record(frame: int, t: float, corners: Sequence[Corner]) -> dict:
     """One JSON line of the real-time output (schema in docs/realtime.md)."""
-    return {"frame": int(frame), "t": _round(t, 6), "corners": [c.as_dict() for c in corners]}
+    return {"frame": int(frame), "t": _round_to(t, 6), "corners": [c.as_dict() for c in corners]}
 
 
 def percentile_ms(values: Sequence[float], q: float) -> float:
@@ -314,7 +314,7 @@ class CornerDetector:
             frame_rc = (crop_rc[0] + off[0], crop_rc[1] + off[1])
             z = window_median_depth(prep.depth_m, crop_rc, self.window)
             if z is not None:
-                z = _round(z, 4)  # rounded first so that xyz_m[2] == depth_m exactly in the output
+                z = _round_to(z, 4)  # rounded first so that xyz_m[2] == depth_m exactly in the output
             xyz = None if z is None else backproject(frame_rc, z, self.intrinsics)
             out.append(Corner(float(v), crop_rc, frame_rc, z, xyz))
         return out

@@ -27,7 +27,7 @@ import torch
 from models.folding import fold_batchnorm, inference_kwargs
 from models.hourglass import StackedHourglass, build_model
 from utils.runtime import cpu_has_fast_bf16, resolve_precision
-from utils.training.engine import heatmap_loss, optimizer_step
+from utils.training.epoch import heatmap_loss, optimizer_step
 
 FULL_MODEL = {"channels": "dec", "depth": True, "stacks": 2, "blocks": 1, "features": 256, "joints": 1}
 PEER_MULTIPLE = 64  # the peer's hourglass upsamples by exact factors of 2: its input must be a multiple of 64
@@ -241,7 +241,7 @@ def math_nan() -> float:
 
 def train_step_fn(size: int, batch: int, precision: str, device: torch.device,
                   features: int = FULL_MODEL["features"]) -> Callable[[], object]:
-    """One RMSprop step of the full model on random data (the loop of utils.training.engine.train_one_epoch)."""
+    """One RMSprop step of the full model on random data (the loop of utils.training.epoch.train_one_epoch)."""
     from utils.runtime import autocast, memory_format
 
     mem = memory_format(precision, device)
@@ -282,7 +282,7 @@ RECIPE = {"features": 128, "input": 256, "batch": 4, "train": 312, "val": 88}
 
 
 def eval_batch_fn(size: int, batch: int, precision: str, device: torch.device, features: int) -> Callable[[], object]:
-    """One evaluation batch as ``utils.training.engine.evaluate`` runs it (autocast, channels_last, all stacks,
+    """One evaluation batch as ``utils.training.epoch.evaluate`` runs it (autocast, channels_last, all stacks,
     loss)."""
     from utils.runtime import autocast, memory_format
 

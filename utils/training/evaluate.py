@@ -16,7 +16,7 @@ from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line
 from utils.runtime import memory_format, pick_device, resolve_precision
-from utils.training.engine import EvalResult, EvalSettings, evaluate
+from utils.training.epoch import EvalResult, EvalSettings, evaluate
 from utils.visualize import heatmap_to_image_frame, output_panel
 
 

@@ -31,7 +31,7 @@ from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line, precisions
 from utils.runtime import memory_format, needs_grad_scaler, pick_device, resolve_precision
 from utils.training import distributed as ddp
-from utils.training.engine import EvalSettings, evaluate, train_one_epoch
+from utils.training.epoch import EvalSettings, evaluate, train_one_epoch
 
 
 def seed_everything(seed: int) -> None:

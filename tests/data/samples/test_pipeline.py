@@ -11,6 +11,7 @@ from data.files.errors import DatasetError
 from data.files.images import write_depth_tif
 from data.files.labels import write_corners_csv
 from data.files.layout import list_samples
+from data.samples import letterbox as LB
 from data.samples import transforms as T
 from data.samples.channels import dec_channels, make_channels
 from data.samples.dataset import CornerDataset, DataConfig, augment
@@ -140,7 +141,7 @@ def test_dataset_image_corners_and_target_agree_after_augmentation(tmp_path):
         ds.set_epoch(epoch)
         for i in range(len(ds)):
             s = ds[i]
-            g = T.Letterbox.from_array(s["geom"].tolist())
+            g = LB.Letterbox.from_array(s["geom"].tolist())
             image, target = s["image"][0].numpy(), s["target"][0].numpy()
             for c in g.to_input(s["corners"].numpy()):
                 if np.isfinite(c).all():
@@ -158,28 +159,28 @@ def test_corner_pushed_out_becomes_invisible():
 
 def test_trim_excess_drops_the_496th_column():
     img = np.zeros((304, 496, 3), np.float32)
-    out, c = T.trim_excess(img, np.array([[10.0, 495.0], [10.0, 494.0]]))
+    out, c = LB.trim_excess(img, np.array([[10.0, 495.0], [10.0, 494.0]]))
     assert out.shape == (304, 495, 3)
     assert np.isnan(c[0]).all() and c[1, 1] == 494.0
 
 
 def test_letterbox_pads_centred_at_495():
-    g = T.letterbox_geometry((304, 495), 495)
+    g = LB.letterbox_geometry((304, 495), 495)
     assert (g.scale, g.off_row, g.off_col) == (1.0, 95, 0)
     img = np.ones((304, 495, 1), np.float32)
-    out = T.letterbox(img, g)
+    out = LB.letterbox(img, g)
     assert out.shape == (495, 495, 1)
     assert out[:95].sum() == 0 and out[95:399].min() == 1 and out[399:].sum() == 0
     np.testing.assert_allclose(g.to_input([[0, 0]]), [[95, 0]])
 
 
 def test_letterbox_scaling_round_trip_and_large_images():
-    g = T.letterbox_geometry((304, 495), 256)
+    g = LB.letterbox_geometry((304, 495), 256)
     p = np.array([[100.0, 200.0], [0.0, 494.0]])
     np.testing.assert_allclose(g.to_image(g.to_input(p)), p, atol=1e-9)
-    big = T.letterbox_geometry((600, 990), 495)  # larger than the canvas: scaled down to fit
+    big = LB.letterbox_geometry((600, 990), 495)  # larger than the canvas: scaled down to fit
     assert big.scale == pytest.approx(0.5)
-    out = T.letterbox(np.ones((600, 990, 3), np.float32), big)
+    out = LB.letterbox(np.ones((600, 990, 3), np.float32), big)
     assert out.shape == (495, 495, 3) and out[big.off_row + 10, 10].min() == 1
 
 
@@ -190,7 +191,7 @@ def test_dataset_sample_targets_sit_on_corners(tmp_path):
         for i in range(len(ds)):
             s = ds[i]
             assert s["image"].shape == (3, size, size) and s["target"].shape == (1, size, size)
-            g = T.Letterbox.from_array(s["geom"].tolist())
+            g = LB.Letterbox.from_array(s["geom"].tolist())
             for c in s["corners"].numpy():
                 if np.isfinite(c).all():
                     r, cc = np.round(g.to_input(c)[0]).astype(int)
@@ -205,7 +206,7 @@ def test_dataset_augmented_target_peaks_within_1px(tmp_path):
         ds.set_epoch(epoch)
         for i in range(len(ds)):
             s = ds[i]
-            g = T.Letterbox.from_array(s["geom"].tolist())
+            g = LB.Letterbox.from_array(s["geom"].tolist())
             t = s["target"][0].numpy()
             for c in g.to_input(s["corners"].numpy()):
                 if np.isfinite(c).all():

@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
+from data.samples.letterbox import letterbox_geometry
 from data.samples.targets import gaussian_heatmap
-from data.samples.transforms import letterbox_geometry
 from utils.live.inference import CornerDetector, InputSpec, window_median_depth
 
 OFF = (DEFAULT_CROP.top, DEFAULT_CROP.left)

@@ -16,7 +16,7 @@ from utils.builders import make_dataset, make_loader
 from utils.config import Config
 from utils.heatmaps.peaks import find_peaks, find_peaks_torch
 from utils.metrics.report import summarize
-from utils.training.engine import EvalSettings, peaks_in_image_frame, score_batch
+from utils.training.epoch import EvalSettings, peaks_in_image_frame, score_batch
 
 
 def _same_peaks(heat: np.ndarray, md: float, thr: float) -> None:

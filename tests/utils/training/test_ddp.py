@@ -23,7 +23,7 @@ from tests.helpers.cli import ROOT
 from utils.builders import make_dataset, model_from_config
 from utils.checkpoint import read_checkpoint
 from utils.config import parse_config
-from utils.training.engine import heatmap_loss
+from utils.training.epoch import heatmap_loss
 from utils.training.train import fit, seed_everything
 
 N_TRAIN = 4

@@ -16,7 +16,7 @@ from tests.helpers.cli import ROOT
 from utils.builders import make_dataset, make_loader, model_from_config
 from utils.checkpoint import read_checkpoint
 from utils.config import Config
-from utils.training.engine import EvalSettings, evaluate, train_one_epoch
+from utils.training.epoch import EvalSettings, evaluate, train_one_epoch
 from utils.training.train import fit
 
 TINY = ["--features", "16", "--input_size", "64", "--precision", "fp32", "--log_dir", "", "--batch_size", "2"]

@@ -1,6 +1,6 @@
 """Memory soak: resident memory per epoch over a small run; it must not grow after the first epoch.
 
-``python -m utils.tools.soak [--epochs 20] [--workers 0] [--limit 5]`` trains a tiny model on generated
+``python -m utils.tools.memory_soak [--epochs 20] [--workers 0] [--limit 5]`` trains a tiny model on generated
 data with TensorBoard scalars, histograms and images on, prints the RSS after every epoch and the
 growth from the end of the first epoch to the end of the last, and exits 1 if it exceeds ``--limit`` %.
 """

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from data.samples.transforms import Letterbox
+from data.samples.letterbox import Letterbox
 from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD, find_peaks_torch
 from utils.metrics.report import MATCH_PX, ImageScore, score_image, summarize
 from utils.runtime import autocast
