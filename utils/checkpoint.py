@@ -28,31 +28,6 @@ def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
-    """Delete ``.NAME.tmpPID`` files left by killed writers (their PID is gone); return them."""
-    removed = []
-    for p in Path(folder).glob(".*.tmp*"):
-        pid = p.name.rsplit(".tmp", 1)[-1]
-        if not pid.isdigit() or _pid_alive(int(pid)):
-            continue  # a live process may be writing it right now
-        try:
-            p.unlink()
-            removed.append(p)
-        except OSError:
-            pass
-    return removed
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """Load a checkpoint file on the CPU with ``weights_only=True``; clear errors otherwise."""
     path = Path(path)

@@ -1,4 +1,5 @@
-"""Device and numeric-precision selection: CUDA when present, bf16 autocast where it is fast."""
+"""The machine it runs on: device and numeric-precision selection (CUDA when present, bf16 autocast where it is
+fast), what /proc says of the CPU and of this process's memory."""
 
 from __future__ import annotations
 
@@ -24,14 +25,52 @@ def pick_device(name: str) -> torch.device:
 
 
 @lru_cache(maxsize=1)
-def cpu_has_fast_bf16() -> bool:
-    """AVX512-BF16 or AMX: bf16 matrix maths run natively (Linux /proc/cpuinfo flags)."""
+def cpu_info() -> str:
+    """The text of /proc/cpuinfo (Linux); empty where there is none."""
     try:
         with open("/proc/cpuinfo") as f:
-            flags = f.read()
+            return f.read()
     except OSError:
-        return False
-    return any(f in flags for f in ("avx512_bf16", "amx_bf16"))
+        return ""
+
+
+def cpu_info_field(name: str) -> str | None:
+    """The first CPU's ``name`` line of /proc/cpuinfo (``model name``, ``cpu MHz``), None if it has none."""
+    for line in cpu_info().splitlines():
+        if line.startswith(name):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def cpu_model() -> str:
+    import platform
+
+    return cpu_info_field("model name") or platform.processor() or "unknown"
+
+
+def cpu_has_fast_bf16() -> bool:
+    """AVX512-BF16 or AMX: bf16 matrix maths run natively (Linux /proc/cpuinfo flags)."""
+    return any(f in cpu_info() for f in ("avx512_bf16", "amx_bf16"))
+
+
+def resident_mib(peak: bool = False) -> float:
+    """This process's resident memory, MiB: now (VmRSS) or its high-water mark (VmHWM), from /proc/self/status.
+
+    The peak is not ``ru_maxrss`` where /proc has it: Linux carries that over exec from the forking parent, so a
+    probe started by a benchmark process already holding 5 GB reports 5 GB whatever it does itself. Without /proc
+    both fall back to ``ru_maxrss``.
+    """
+    key = "VmHWM:" if peak else "VmRSS:"
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:

@@ -23,10 +23,9 @@ from data.files.crop import DEFAULT_CROP, FRAME_SHAPE, CropBox, crop_frame
 from data.files.errors import DatasetError, UserError
 from data.files.images import DEPTH_SUFFIXES, depth_to_metres, read_raw_array, read_rgb, write_depth_tif, write_rgb_png
 from data.files.labels import COLORS, read_corners_csv, write_corners_csv
-from data.files.layout import natural_key
+from data.files.layout import highest_sample_number, natural_key
 
 SPLITS = ("train_dataset", "val_dataset")
-SAMPLE_FILE = re.compile(r"^image(\d+)(?:_[a-z]+)?\.[a-z0-9]+$", re.IGNORECASE)
 CAPTURE_RGB = re.compile(r"^image(\d+)_rgb\.png$", re.IGNORECASE)
 SPLIT_BLOCK = 20  # split is exact within each block of 20 consecutive samples
 
@@ -108,15 +107,7 @@ def is_bag(src: Path) -> bool:
 # --- numbering and split ---------------------------------------------------------------
 def highest_index(out: Path) -> int:
     """Highest N of any ``imageN*`` file in the split folders; -1 if none."""
-    best = -1
-    for split in SPLITS:
-        d = out / split
-        if d.is_dir():
-            for p in d.iterdir():
-                m = SAMPLE_FILE.match(p.name)
-                if m:
-                    best = max(best, int(m.group(1)))
-    return best
+    return highest_sample_number(*(out / split for split in SPLITS))
 
 
 def is_taken(out: Path, n: int) -> bool:

@@ -10,7 +10,6 @@ Turn the folder into samples with ``python -m data.capture.ingest DIR --out data
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import threading
 from pathlib import Path
@@ -23,11 +22,11 @@ from data.capture.rosbag import HW_DEPTH_TOPIC, RGB_TOPIC, decode_image
 from data.files.crop import DEFAULT_CROP, CropBox, crop_frame
 from data.files.images import depth_to_metres, write_depth_tif, write_rgb_png
 from data.files.labels import COLORS
+from data.files.layout import highest_sample_number
 
 NO_ROS = ("data.capture.record needs ROS: neither rospy (ROS 1) nor rclpy (ROS 2) is importable. Source your ROS "
           "setup (e.g. `source /opt/ros/humble/setup.bash`) and retry, or record a bag with `rosbag record` / "
           "`ros2 bag record` and run `python -m data.capture.ingest BAG --out DIR`.")
-CAPTURE_FILE = re.compile(r"^image(\d+)(?:_[a-z]+)?\.[a-z0-9]+$", re.IGNORECASE)
 
 
 def ros_flavour() -> str | None:
@@ -39,8 +38,7 @@ def ros_flavour() -> str | None:
 
 def next_index(out: Path) -> int:
     """One past the highest N of any ``imageN*`` file in ``out`` (0 for an empty folder)."""
-    ns = [int(m.group(1)) for p in out.iterdir() if (m := CAPTURE_FILE.match(p.name))] if out.is_dir() else []
-    return max(ns, default=-1) + 1
+    return highest_sample_number(out) + 1
 
 
 def _header_time(msg: Any) -> float:

@@ -6,6 +6,8 @@ import contextlib
 import os
 from pathlib import Path
 
+TEMP_MARK = ".tmp"  # a write goes to .NAME.tmpPID beside NAME first
+
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:
     """Write to a temporary file in the same folder, fsync, then rename over ``path``.
@@ -14,7 +16,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = Tru
     (the synthetic generator) that sync once at the end instead of once per file.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
             if KILL_AT_WRITE_ENV in os.environ:
@@ -47,3 +49,29 @@ def _test_kill_point(f, data: bytes) -> None:
         import signal
 
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files of :func:`atomic_write_bytes` that killed writers left (their PID is gone);
+    return them."""
+    removed = []
+    for p in Path(folder).glob(f".*{TEMP_MARK}*"):
+        pid = p.name.rsplit(TEMP_MARK, 1)[-1]
+        if not pid.isdigit() or _pid_alive(int(pid)):
+            continue  # a live process may be writing it right now
+        try:
+            p.unlink()
+            removed.append(p)
+        except OSError:
+            pass
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

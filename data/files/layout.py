@@ -18,8 +18,16 @@ def natural_key(text: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)]
 
 
+SAMPLE_FILE = re.compile(r"^image(\d+)(?:_[a-z]+)?\.[a-z0-9]+$", re.IGNORECASE)  # imageN.tif, imageN_rgb.png, ...
 DEPTH_NAMES = ("{}.tif", "{}.tiff", "{}.npy", "{}_depth.tif", "{}_depth.png", "{}_depth.npy")
 RGB_NAMES = ("{}.png", "{}_rgb.png")
+
+
+def highest_sample_number(*folders: str | os.PathLike) -> int:
+    """Highest N of any ``imageN*`` file in ``folders`` (a missing folder has none); -1 if none."""
+    ns = [int(m.group(1)) for d in map(Path, folders) if d.is_dir() for p in d.iterdir()
+          if (m := SAMPLE_FILE.match(p.name))]
+    return max(ns, default=-1)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import numpy as np
 
 from data.files.atomic import atomic_write_bytes
 from data.files.errors import DatasetError
-from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_depth_tif
+from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_depth_tif, write_rgb_png
 from data.files.labels import COLORS, read_json_object
 from data.interop.common import (
     SPLITS,
@@ -34,7 +34,6 @@ from data.interop.common import (
     positional_names,
     refuse_overwrite,
     resize_sample,
-    write_png,
     write_sources,
 )
 
@@ -229,7 +228,7 @@ def write_coco(samples: list[Sample], out: Path, size, splits: list[str], force:
             write_depth_tif(out / sp / f"{name}.tif", prep.depth, fmt=s.depth_fmt)
             entry["depth_file_name"] = f"{sp}/{name}.tif"
         if prep.rgb is not None:
-            write_png(out / sp / f"{name}.png", prep.rgb)
+            write_rgb_png(out / sp / f"{name}.png", prep.rgb, compress_level=1)
         entry["file_name"] = f"{sp}/{name}.png" if prep.rgb is not None else entry["depth_file_name"]
         entry.update({k: v for k, v in s.fields.items() if k not in entry})
         docs[sp]["images"].append(entry)

@@ -23,7 +23,7 @@ import numpy as np
 from data.files.atomic import atomic_write_bytes
 from data.files.crop import CANVAS
 from data.files.errors import DatasetError, UserError
-from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_depth_tif
+from data.files.images import depth_to_metres, read_raw_array, read_rgb, write_depth_tif, write_rgb_png
 from data.files.labels import COLORS, EXTRA_CORNER, corner_names, format_corners_csv, parse_corners_csv
 from data.files.layout import natural_key
 
@@ -126,17 +126,6 @@ def resize_rgb(rgb: np.ndarray, shape: Sequence[int]) -> np.ndarray:
         return rgb
     shrink = shape[0] * shape[1] < rgb.shape[0] * rgb.shape[1]
     return cv2.resize(rgb, (int(shape[1]), int(shape[0])), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-
-
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    """Lossless RGB PNG at zlib level 1, atomically: the default level spends most of a conversion's time."""
-    from data.files.opencv import cv2
-
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8), cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise OSError(f"{path}: could not encode the PNG")
-    atomic_write_bytes(path, buf.tobytes())
 
 
 def resize_sample(sample: Sample, size: str | tuple[int, int]) -> ResizedSample:
@@ -430,8 +419,8 @@ def write_report(samples: list[Sample], out: Path, size, splits: list[str], forc
                 stale.unlink()
         if prep.depth is not None:
             write_depth_tif(d / f"{name}.tif", prep.depth, fmt=s.depth_fmt)
-        if prep.rgb is not None:
-            write_png(d / f"{name}.png", prep.rgb)
+        if prep.rgb is not None:  # zlib level 1: the default level spends most of a conversion's time
+            write_rgb_png(d / f"{name}.png", prep.rgb, compress_level=1)
         atomic_write_bytes(d / f"{name}.json", (json.dumps(make_sidecar(s.source, prep), indent=1) + "\n").encode())
         atomic_write_bytes(d / f"{name}.csv", format_corners_csv(prep.label_points(), prep.names).encode())
         stats.add(sp, prep)

@@ -20,10 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from data.files.atomic import atomic_write_bytes
 from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
 from data.files.errors import UserError
-from data.files.images import write_depth_tif
+from data.files.images import write_depth_tif, write_rgb_png
 from data.files.labels import COLORS, write_corners_csv
 from data.synthetic.cloth import Cloth, place
 from data.synthetic.common import _low_sat_colour, corner_records, labels_from_render, round_floats
@@ -167,7 +166,7 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
     name = f"image{index}"
     # no fsync per file (a third of the writing time); generate() syncs once before meta.json
     write_depth_tif(part / f"{name}.tif", arrays["depth"], params.depth_format, durable=False)
-    _write_png_fast(part / f"{name}.png", arrays["rgb"])
+    write_rgb_png(part / f"{name}.png", arrays["rgb"], compress_level=1, fast=True, durable=False)
     write_corners_csv(part / f"{name}.csv", arrays["labels"], durable=False)
     dest = out / f"{split}_dataset"
     for ext in (".tif", ".png", ".csv"):
@@ -178,20 +177,6 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
     tmp.write_bytes(rec)
     os.replace(tmp, out / STATE_DIR / "samples" / f"{name}.json")
     return meta
-
-
-def _write_png_fast(path: Path, rgb: np.ndarray) -> None:
-    """RGB PNG through OpenCV, zlib level 1, "up" filter, Huffman-only: measured here 7.5 ms and 498 KB
-    for a 480x640 frame against 22 ms and 550 KB at level 1 with the default filter and strategy."""
-    from data.files.opencv import cv2
-
-    opts = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # recent OpenCV (5.1 here); older ones keep the default filter
-        opts += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), opts)
-    if not ok:
-        raise OSError(f"{path}: PNG encoding failed")
-    atomic_write_bytes(path, buf.tobytes(), durable=False)
 
 
 def _worker(job: tuple[str, str, int, dict]) -> int:

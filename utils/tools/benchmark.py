@@ -11,8 +11,6 @@ import argparse
 import copy
 import json
 import os
-import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -26,7 +24,7 @@ import torch
 
 from models.folding import fold_batchnorm, inference_kwargs
 from models.hourglass import StackedHourglass, build_model
-from utils.runtime import cpu_has_fast_bf16, resolve_precision
+from utils.runtime import cpu_has_fast_bf16, cpu_info, cpu_info_field, cpu_model, resident_mib, resolve_precision
 from utils.training.epoch import heatmap_loss, optimizer_step
 
 FULL_MODEL = {"channels": "dec", "depth": True, "stacks": 2, "blocks": 1, "features": 256, "joints": 1}
@@ -416,22 +414,7 @@ def memory_probe(size: int, batch: int, precision: str, steps: int) -> dict:
     f = train_step_fn(size, batch, precision, torch.device("cpu"))
     for _ in range(steps):
         f()
-    return {"peak_rss_mb": peak_rss_mb()}
-
-
-def peak_rss_mb() -> float:
-    """This process's peak resident memory: VmHWM, the high-water mark of its own address space.
-
-    Not ``ru_maxrss``: Linux carries that over exec from the forking parent, so a probe started by a
-    benchmark process already holding 5 GB reports 5 GB whatever it does itself.
-    """
-    try:
-        for line in open("/proc/self/status"):
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"peak_rss_mb": resident_mib(peak=True)}
 
 
 def bench_memory(args, rows: list[Row]) -> None:
@@ -460,30 +443,12 @@ def _progress(rows: list[Row]) -> None:
     _progress.done = len(rows)
 
 
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def cpu_peak_gflops(cores: int) -> dict:
     """Theoretical peak from the clock: 64 fp32 FLOP/cycle/core (2 AVX-512 FMA units, an assumption)
     and 1024 bf16 FLOP/cycle/core with AMX."""
-    mhz = 0.0
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("cpu MHz"):
-                mhz = float(line.split(":")[1])
-                break
-    except OSError:
-        pass
-    ghz = mhz / 1e3
-    flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
-    return {"ghz": ghz, "fp32": cores * ghz * 64, "bf16_amx": cores * ghz * 1024 if "amx_bf16" in flags else None}
+    ghz = float(cpu_info_field("cpu MHz") or 0) / 1e3
+    return {"ghz": ghz, "fp32": cores * ghz * 64,
+            "bf16_amx": cores * ghz * 1024 if "amx_bf16" in cpu_info() else None}
 
 
 ISSUE16 = {  # issue 16's targets (the README's speed section)

@@ -20,6 +20,7 @@ from pathlib import Path
 from data.files.errors import UserError
 from utils.config import Config
 from utils.runtime import pick_device, resolve_precision
+from utils.training.train import best_score
 
 # each run: name, the report's figure it reproduces, and its settings
 GRID = (
@@ -82,7 +83,7 @@ def run_grid(data_dir: str, out: Path, schedule: str, seed: int = 0, pretrained:
 def result_row(name: str, figure: str, history: list[dict], wall_s: float, precision: str,
                input_size: int, features: int, schedule: str) -> dict:
     """One table row: the best epoch's and the last epoch's validation metrics."""
-    best = max(history, key=_score)
+    best = max(history, key=lambda h: best_score({"recall": h["val_recall"], "precision1": h["val_precision1"]}))
     last = history[-1]
     return {"run": name, "figure": figure, "schedule": schedule, "epochs": len(history),
             "best_epoch": int(best["epoch"]),
@@ -104,11 +105,6 @@ def merge_rows(old: list[dict], new: list[dict], path: Path | str = "results.jso
     by_name.update({r["run"]: r for r in new})
     order = [g[0] for g in GRID]
     return sorted(by_name.values(), key=lambda r: order.index(r["run"]) if r["run"] in order else len(order))
-
-
-def _score(h: dict) -> float:
-    r, p = h["val_recall"], h["val_precision1"]
-    return (0 if math.isnan(r) else r) + (0 if math.isnan(p) else p)
 
 
 def write_history(path: Path, history: list[dict]) -> None:

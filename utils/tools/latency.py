@@ -113,10 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = bench(args.ckpt, args.frames, args.precisions.split(","), args.backends.split(","),
                  features=args.features, input_size=args.input_size)
     import os
-    import platform
 
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
-               platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
+    from utils.runtime import cpu_model
+
+    cpu = cpu_model()
     what = args.ckpt or f"random weights, features {args.features}, input {args.input_size}"
     print(f"{time.strftime('%Y-%m-%d')}, {cpu}, {os.cpu_count()} cores, torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), load average {os.getloadavg()[0]:.1f}; {what}")

@@ -13,19 +13,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-
-def rss_mib() -> float:
-    """Resident set size of this process, MiB (Linux /proc; falls back to the peak from getrusage)."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+from utils.runtime import resident_mib
 
 
 def soak(epochs: int = 20, workers: int = 0, samples: int = 6, input_size: int = 64, features: int = 16,
@@ -45,7 +33,7 @@ def soak(epochs: int = 20, workers: int = 0, samples: int = 6, input_size: int =
         # Called at the start of each epoch, i.e. after the previous epoch's logging and checkpoints.
         if kwargs.get("epoch", args[7] if len(args) > 7 else 0) > 0:
             gc.collect()
-            rss.append(rss_mib())
+            rss.append(resident_mib())
             print(f"epoch {len(rss) - 1:3d}: RSS {rss[-1]:8.1f} MiB", file=sys.__stdout__, flush=True)
         return real_epoch(*args, **kwargs)
 
@@ -64,7 +52,7 @@ def soak(epochs: int = 20, workers: int = 0, samples: int = 6, input_size: int =
         finally:
             train.train_one_epoch = real_epoch
         gc.collect()
-        rss.append(rss_mib())
+        rss.append(resident_mib())
         print(f"epoch {len(rss) - 1:3d}: RSS {rss[-1]:8.1f} MiB", flush=True)
     return rss
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from data.files.atomic import remove_stale_temps
 from utils.builders import (
     apply_checkpoint_config,
     check_sizes,
@@ -25,7 +26,7 @@ from utils.builders import (
     override_schedule,
     restore_training_settings,
 )
-from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, remove_stale_temps, save_checkpoint
+from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, save_checkpoint
 from utils.config import Config
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line, precisions

@@ -169,3 +169,24 @@ def test_reading_labels_does_not_load_opencv(tmp_path):
             "print(names, len(samples), 'cv2' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert out.split("\n")[0] == "['red', 'green', 'yellow', 'blue'] 1 False"
+
+
+@pytest.mark.parametrize("kw", [{}, {"compress_level": 1}, {"compress_level": 1, "fast": True, "durable": False}])
+def test_one_png_writer_for_every_speed_is_lossless(tmp_path, kw):
+    """The tiny datasets, the converters and the generator all write through write_rgb_png: every setting reads
+    back the same pixels, in RGB order."""
+    from data.files.images import write_rgb_png
+
+    rgb = np.random.default_rng(0).integers(0, 256, (7, 9, 3), dtype=np.uint8)
+    write_rgb_png(tmp_path / "x.png", rgb, **kw)
+    np.testing.assert_array_equal(np.array(Image.open(tmp_path / "x.png")), rgb)
+    assert [p.name for p in tmp_path.iterdir()] == ["x.png"]  # no temp file left
+
+
+def test_highest_sample_number_reads_every_name_form(tmp_path):
+    from data.files.layout import highest_sample_number
+
+    for name in ("image3.tif", "image12_rgb.png", "image7_annotated.png", "notes.txt", "image.csv"):
+        (tmp_path / name).write_bytes(b"")
+    assert highest_sample_number(tmp_path, tmp_path / "missing") == 12
+    assert highest_sample_number(tmp_path / "missing") == -1
