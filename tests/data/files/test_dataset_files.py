@@ -16,13 +16,12 @@ from data.files.errors import DatasetError
 from data.files.images import write_depth_tif
 from data.files.layout import dataset_fingerprint, fingerprint_manifest, list_samples
 from data.synthetic.generate import GenParams, generate
-from data.synthetic.tiny import write_dataset
 from tests.helpers.cli import ROOT
 
 
 # --- fingerprint ----------------------------------------------------------------------
-def test_fingerprint_order_is_split_then_natural_sample_order_then_tif_png_csv(tmp_path):
-    root = write_dataset(tmp_path / "d", n_train=3, n_val=1, seed=0)
+def test_fingerprint_order_is_split_then_natural_sample_order_then_tif_png_csv(tiny_dataset):
+    root = tiny_dataset(n_train=3, n_val=1, seed=0)
     tr = root / "train_dataset"
     for ext in (".tif", ".png", ".csv"):  # image10 sorts after image2 (natural order), not after image1
         shutil.copy(tr / f"image0{ext}", tr / f"image10{ext}")
@@ -31,8 +30,8 @@ def test_fingerprint_order_is_split_then_natural_sample_order_then_tif_png_csv(t
     assert names == [f"{s}{ext}" for s in stems for ext in (".tif", ".png", ".csv")]
 
 
-def test_fingerprint_is_sha256sum_of_the_files_in_that_order(tmp_path):
-    root = write_dataset(tmp_path / "d", n_train=2, n_val=1, seed=1)
+def test_fingerprint_is_sha256sum_of_the_files_in_that_order(tiny_dataset):
+    root = tiny_dataset(n_train=2, n_val=1, seed=1)
     manifest = fingerprint_manifest(root)
     for line in manifest.splitlines():
         digest, name = line.split("  ", 1)
@@ -47,8 +46,8 @@ def test_fingerprint_is_sha256sum_of_the_files_in_that_order(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["train_dataset/image1.tif", "train_dataset/image0.png", "val_dataset/image0.csv"])
-def test_fingerprint_changes_with_one_byte_of_one_sample(tmp_path, name):
-    root = write_dataset(tmp_path / "d", n_train=2, n_val=1, seed=2)
+def test_fingerprint_changes_with_one_byte_of_one_sample(name, tiny_dataset):
+    root = tiny_dataset(n_train=2, n_val=1, seed=2)
     before = dataset_fingerprint(root)
     assert dataset_fingerprint(root) == before  # stable
     path = root / name
@@ -61,8 +60,8 @@ def test_fingerprint_changes_with_one_byte_of_one_sample(tmp_path, name):
     assert dataset_fingerprint(root) == before
 
 
-def test_fingerprint_ignores_what_is_not_a_sample_file(tmp_path):
-    root = write_dataset(tmp_path / "d", n_train=2, n_val=1, seed=3)
+def test_fingerprint_ignores_what_is_not_a_sample_file(tmp_path, tiny_dataset):
+    root = tiny_dataset(n_train=2, n_val=1, seed=3)
     before = dataset_fingerprint(root)
     (root / "meta.json").write_text("{}")
     (root / "train_dataset" / "notes.txt").write_text("x")
@@ -71,8 +70,8 @@ def test_fingerprint_ignores_what_is_not_a_sample_file(tmp_path):
         dataset_fingerprint(tmp_path / "empty")
 
 
-def test_fingerprint_cli_one_line_and_errors(tmp_path):
-    root = write_dataset(tmp_path / "d", n_train=1, n_val=1, seed=4)
+def test_fingerprint_cli_one_line_and_errors(tmp_path, tiny_dataset):
+    root = tiny_dataset(n_train=1, n_val=1, seed=4)
     ok = subprocess.run([sys.executable, "-m", "data.files.layout", "--fingerprint", str(root)], cwd=ROOT,
                         capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0 and ok.stdout == dataset_fingerprint(root) + "\n", ok.stderr
@@ -105,8 +104,8 @@ def test_get_dataset_prints_the_fingerprint(tmp_path):
 
 
 # --- images without a label CSV ---------------------------------------------------------
-def test_images_without_csv_are_counted_in_one_warning(tmp_path, capsys):
-    root = write_dataset(tmp_path / "d", n_train=2, n_val=1, seed=5)
+def test_images_without_csv_are_counted_in_one_warning(capsys, tiny_dataset):
+    root = tiny_dataset(n_train=2, n_val=1, seed=5)
     tr = root / "train_dataset"
     depth = np.full((304, 496), 1.0, np.float32)
     write_depth_tif(tr / "image7.tif", depth)  # depth and RGB of one unlabelled sample: counted once
@@ -123,8 +122,8 @@ def test_images_without_csv_are_counted_in_one_warning(tmp_path, capsys):
     assert "image7, image12, image20" in err, err
 
 
-def test_no_warning_when_every_image_has_its_csv(tmp_path, capsys):
-    root = write_dataset(tmp_path / "d", n_train=2, n_val=1, seed=6)
+def test_no_warning_when_every_image_has_its_csv(capsys, tiny_dataset):
+    root = tiny_dataset(n_train=2, n_val=1, seed=6)
     capsys.readouterr()
     list_samples(root / "train_dataset")
     assert capsys.readouterr().err == ""

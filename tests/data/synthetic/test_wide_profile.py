@@ -17,7 +17,6 @@ from data.synthetic.mix import mix
 from data.synthetic.render import Camera
 from data.synthetic.scene import Table, box, mesh_depth
 from data.synthetic.sensor import SENSOR_FAMILIES
-from data.synthetic.tiny import write_dataset
 from data.synthetic.wide import WideParams, _second_cloth, draw_camera
 
 
@@ -188,9 +187,9 @@ def test_wide_dataset_on_disk_records_every_sample(tmp_path):
     assert json.loads((out / "meta.json").read_text())["samples"][0]["profile"] == "wide"
 
 
-def test_mix_links_every_source_under_its_own_prefix(tmp_path):
-    a = write_dataset(tmp_path / "a", n_train=3, n_val=2, seed=1)
-    b = write_dataset(tmp_path / "b", n_train=2, n_val=1, seed=2)
+def test_mix_links_every_source_under_its_own_prefix(tmp_path, tiny_dataset):
+    a = tiny_dataset(n_train=3, n_val=2, seed=1)
+    b = tiny_dataset(n_train=2, n_val=1, seed=2)
     rec = mix(tmp_path / "m", [a, b], val_sources=[b])
     assert (rec["train"], rec["val"]) == (5, 1)
     names = sorted(p.name for p in (tmp_path / "m" / "train_dataset").glob("*.csv"))

@@ -8,12 +8,11 @@ import json
 import pytest
 
 from data.files.errors import UserError
-from data.synthetic.tiny import write_dataset
 from utils.tools.experiments import GRID, main
 
 
-def test_quick_grid_writes_table_histories_and_plots(tmp_path, capsys):
-    data = write_dataset(tmp_path / "data", 4, 2, seed=21)
+def test_quick_grid_writes_table_histories_and_plots(tmp_path, capsys, tiny_dataset):
+    data = tiny_dataset(4, 2, seed=21)
     out = tmp_path / "results"
     assert main(["--quick", "--data_dir", str(data), "--out", str(out)]) == 0
     table = (out / "results.md").read_text()
@@ -28,8 +27,8 @@ def test_quick_grid_writes_table_histories_and_plots(tmp_path, capsys):
     assert (out / "loss.png").stat().st_size > 1000 and (out / "metrics.png").stat().st_size > 1000
 
 
-def test_only_rerun_keeps_the_other_runs_rows(tmp_path):
-    data = write_dataset(tmp_path / "data", 4, 2, seed=22)
+def test_only_rerun_keeps_the_other_runs_rows(tmp_path, tiny_dataset):
+    data = tiny_dataset(4, 2, seed=22)
     out = tmp_path / "results"
     assert main(["--quick", "--data_dir", str(data), "--out", str(out), "--only", "dec,depth"]) == 0
     first = json.loads((out / "results.json").read_text())

@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from data.synthetic.seeds import TRAIN_SEED_LIMIT, is_benchmark_seed, is_training_seed
-from data.synthetic.tiny import write_dataset
 from tests.helpers.cli import ROOT
 from utils.builders import model_from_config
 from utils.checkpoint import save_checkpoint
@@ -162,8 +161,8 @@ def test_median_and_worst_on_hand_made_numbers():
     assert not any(t["met"] for t in s["targets"].values())
 
 
-def test_benchmark_metrics_equal_main_evaluation(tmp_path):
-    data = write_dataset(tmp_path / "data", 1, 4, seed=21)
+def test_benchmark_metrics_equal_main_evaluation(tmp_path, tiny_dataset):
+    data = tiny_dataset(1, 4, seed=21)
     ck = tiny_ckpt(tmp_path / "a.pth", 1)
     from utils.training.evaluate import run_evaluation
 
@@ -173,14 +172,14 @@ def test_benchmark_metrics_equal_main_evaluation(tmp_path):
         assert got[k] == ref[k] or (math.isnan(got[k]) and math.isnan(ref[k])), k
 
 
-def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys):
+def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dataset):
     a = tiny_ckpt(tmp_path / "old.pth", 1)
     b = tiny_ckpt(tmp_path / "new.pth", 2)
     loo = tiny_ckpt(tmp_path / "loo_tilt.pth", 3)
-    default = write_dataset(tmp_path / "default", 1, 2, seed=22)
-    real = write_dataset(tmp_path / "real", 0, 2, seed=23)
+    default = tiny_dataset(1, 2, seed=22)
+    real = tiny_dataset(0, 2, seed=23)
     flat = tmp_path / "flat"
-    shutil.copytree(write_dataset(tmp_path / "flatsrc", 0, 2, seed=24) / "val_dataset", flat)
+    shutil.copytree(tiny_dataset(0, 2, seed=24) / "val_dataset", flat)
     out, cache = tmp_path / "results", tmp_path / "cache"
     args = ["--ckpt", str(a), "--ckpt", str(b), "--label", "old", "--label", "new", "--quick", "--cache", str(cache),
             "--data_dir", str(default), "--real", str(real), "--real", str(flat),

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from data.synthetic.tiny import write_dataset
 from models.folding import fold_batchnorm
 from models.hourglass import StackedHourglass
 from utils.builders import make_dataset, make_loader
@@ -83,9 +82,9 @@ def test_folded_batchnorm_gives_the_same_heatmaps() -> None:
         torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
 
 
-def test_metrics_at_smaller_inputs_are_in_crop_pixels(tmp_path: Path) -> None:
+def test_metrics_at_smaller_inputs_are_in_crop_pixels(tmp_path: Path, tiny_dataset) -> None:
     """Perfect heatmaps (the targets) at input 128 and 256 score the same, with peaks in crop pixels."""
-    data = write_dataset(tmp_path / "data", n_train=1, n_val=4, seed=3)
+    data = tiny_dataset(n_train=1, n_val=4, seed=3)
     for size in (128, 256):
         cfg = Config.of(data_dir=str(data), input_size=size, augment=False, batch_size=4)
         batch = next(iter(make_loader(make_dataset(cfg, "val", train=False), cfg, False, torch.device("cpu"))))

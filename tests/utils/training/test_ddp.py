@@ -18,7 +18,6 @@ import pytest
 import torch
 from torch.utils.data.distributed import DistributedSampler
 
-from data.synthetic.tiny import write_dataset
 from tests.helpers.cli import ROOT
 from utils.builders import make_dataset, model_from_config
 from utils.checkpoint import read_checkpoint
@@ -75,8 +74,8 @@ def _reference_epoch(args: list[str]) -> tuple[float, dict]:
     return sum(losses) / len(losses), {k: v.detach().clone() for k, v in model.named_parameters()}
 
 
-def test_two_processes_match_one_and_checkpoints_move_between_them(tmp_path: Path) -> None:
-    data = write_dataset(tmp_path / "data", n_train=N_TRAIN, n_val=2, seed=5)
+def test_two_processes_match_one_and_checkpoints_move_between_them(tmp_path: Path, tiny_dataset) -> None:
+    data = tiny_dataset(n_train=N_TRAIN, n_val=2, seed=5)
     ck = tmp_path / "ck"
     _torchrun(_args(data, ck, epochs=1))
     c0 = read_checkpoint(ck / "hg_ckpt_0.pth")

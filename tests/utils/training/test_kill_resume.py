@@ -22,7 +22,6 @@ import pytest
 import torch
 
 from data.files.atomic import KILL_AT_WRITE_ENV
-from data.synthetic.tiny import write_dataset
 from tests.helpers.cli import ENV, ROOT, TINY
 from utils.checkpoint import read_checkpoint
 from utils.config import parse_config
@@ -113,8 +112,8 @@ def sigint_reaches_children():
     signal.signal(signal.SIGINT, old)
 
 
-def test_killed_runs_resume_bit_exact(tmp_path, sigint_reaches_children):
-    data = write_dataset(tmp_path / "d", n_train=3, n_val=1, seed=2)
+def test_killed_runs_resume_bit_exact(tmp_path, sigint_reaches_children, tiny_dataset):
+    data = tiny_dataset(n_train=3, n_val=1, seed=2)
     base = ["--data_dir", str(data), *RUN]
     # Reference: one uninterrupted run, in this process (same single thread as the children).
     from utils.training.train import fit
