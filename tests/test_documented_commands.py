@@ -38,7 +38,7 @@ def runnable(module: str) -> bool:
 def test_the_documented_commands_are_found():
     cmds = documented_commands()
     assert {"data.synthetic", "data.capture", "utils.live.export", "utils.tools.benchmark", "tests.ros_peer",
-            "utils.config"} <= set(cmds)
+            "utils.config", "data.files.layout", "utils.tools.memory_soak"} <= set(cmds)
 
 
 def test_every_documented_command_runs_a_module_of_the_project():
@@ -49,3 +49,4 @@ def test_every_documented_command_runs_a_module_of_the_project():
 def test_a_moved_module_is_caught():
     assert not runnable("data.format") and not runnable("data.files.format")  # moved to data.files.layout
     assert runnable("data.files.layout") and runnable("data.synthetic")
+    assert not runnable("utils.tools.soak") and runnable("utils.tools.memory_soak")  # renamed to say what it measures

@@ -6,7 +6,7 @@ import contextlib
 import os
 from pathlib import Path
 
-TEMP_MARK = ".tmp"  # a write goes to .NAME.tmpPID beside NAME first
+TEMP_MARK = ".tmp"  # .NAME.tmpPID: hidden beside NAME, and its PID tells a killed writer's file from a live one's
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:
