@@ -381,10 +381,13 @@ def test_stopped_camera_warns_waits_idle_and_sigterm_exits_within_a_second(ros_e
         peer = Peer(ros_env, frames_dir, topics(ns))
         assert peer.ask(cmd="wait_links", timeout=TIMEOUT)["ok"]
         node.wait_line(r"^camera_info from")
-        peer.ask(cmd="publish", i=0)
-        peer.ask(cmd="publish", i=1)
+        for i in range(2):  # each frame processed before the next, and both before the camera stops
+            peer.ask(cmd="publish", i=i)
+            node.wait_line(r"^\{", key="out", count=i + 1)
         peer.close()  # the camera stops
-        node.wait_line(r"^warning: no new depth image on /cam_b/depth_registered/image_raw for 1\.\d s")
+        first = node.wait_line(r"^warning: no new depth image on /cam_b/depth_registered/image_raw for \d+\.\d s")
+        # after the timeout, not before (a loaded machine may wake the node late, so no upper bound)
+        assert float(re.search(r"for (\d+\.\d) s", first).group(1)) >= 1.0, first
         c0, t0 = node.cpu_s(), time.monotonic()
         node.wait_line(r"^warning: no new depth image on /cam_b/depth_registered/image_raw", count=3)
         c1, t1 = node.cpu_s(), time.monotonic()
@@ -400,7 +403,7 @@ def test_stopped_camera_warns_waits_idle_and_sigterm_exits_within_a_second(ros_e
     node.finish()
     assert rc == 128 + signal.SIGTERM and took < 1.0, f"exit {rc} after {took:.2f} s"
     m = SUMMARY.match(node.lines["err"][-1])
-    assert m and m.group(3) == "2" and int(m.group(1)) + int(m.group(2)) == 2, node.lines["err"][-1]
+    assert m and (m.group(1), m.group(2), m.group(3)) == ("2", "0", "2"), node.lines["err"][-1]
 
 
 @needs_ros
