@@ -10,7 +10,7 @@
 # Nothing here runs by itself: a download happens only when you run this with --url.
 set -euo pipefail
 
-SHIPPED_SHA256="9665afd1e4781725ee21d201922b26391066e2b7ffc25384e011a8e38631fd19"
+SHIPPED_SHA256="34b1bde809982e53e2d2a4b1bdf2b6a685e1b24bcf43c9f57e8e4ef7706795c0"
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 url=""
