@@ -16,6 +16,8 @@ DOCS = ROOT / "docs"
 PAGES = (
     ("synthetic.md", "Synthetic data: the calibrated and the wide generator profiles, statistics, the "
                      "generalisation benchmark"),
+    ("data-format.md", "Data format and preprocessing in full: labels, depth encodings, crop, channels, padding"),
+    ("training.md", "Checkpoints, TensorBoard, devices and precision"),
     ("results.md", "Results: the report's experiments rerun, the shipped model, the report's comparisons"),
     ("capture.md", "Creating a dataset from your own captures: record, ingest bags, annotate tapes, train"),
     ("public-data.md", "Training on real public data: ViCoS towels, COCO keypoints, comparing with published numbers"),

@@ -17,7 +17,7 @@ import numpy as np
 
 from data.files.errors import DatasetError
 from data.files.labels import COLORS, read_corners_csv
-from data.files.layout import natural_key
+from data.files.layout import list_samples
 
 # Counted from the 400 CSVs published with the report (see original-dataset-stats.md).
 ORIGINAL = {
@@ -39,16 +39,10 @@ ORIGINAL = {
 
 
 def find_csvs(root: Path) -> list[Path]:
-    """Label files of a dataset folder: its train/val subfolders, or the folder itself."""
-    subs = [root / "train_dataset", root / "val_dataset"]
-    files: list[Path] = []
-    if any(s.is_dir() for s in subs):
-        for s in subs:
-            if s.is_dir():
-                files += sorted(s.glob("image*.csv"), key=lambda p: natural_key(p.name))
-    else:
-        files = sorted(root.glob("image*.csv"), key=lambda p: natural_key(p.name))
-    return files
+    """Label files of a dataset folder: its train/val subfolders, or the folder itself (the loader's own rule
+    for which files make a sample, so mixed sets' prefixed names count too)."""
+    splits = [d for d in (root / "train_dataset", root / "val_dataset") if d.is_dir()] or [root]
+    return [s.csv for d in splits for s in list_samples(d)]
 
 
 def compute(points: list[np.ndarray]) -> dict:
