@@ -12,6 +12,7 @@ See docs/realtime.md.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import math
 import os
@@ -369,6 +370,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    # `kill -USR1 PID` prints every thread's stack to stderr: how to see where a live node that receives nothing
+    # is waiting, without stopping it
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     code = main()
     # Everything is written and closed by now. Leave without the interpreter's teardown, which takes up to a
     # second with torch loaded: roslaunch and systemd wait for this exit after their SIGINT / SIGTERM.
