@@ -325,6 +325,32 @@ def test_roscore_fixture_never_takes_another_runs_master(tmp_path, monkeypatch):
             _stop(core)
     finally:
         _stop(other)
+        # roslaunch gives rosmaster and rosout sessions of their own, and this roscore, started without a
+        # ROS_MASTER_URI for its port, was seen to leave them running: end whatever still logs under tmp_path
+        _kill_processes_mentioning(str(tmp_path))
+    assert not _processes_mentioning(str(tmp_path))
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and text in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                out.append(int(d.name))
+        except OSError:
+            continue  # gone meanwhile
+    return out
+
+
+def _kill_processes_mentioning(text: str) -> None:
+    for pid in _processes_mentioning(text):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            continue
+    end = time.monotonic() + 10
+    while _processes_mentioning(text) and time.monotonic() < end:
+        time.sleep(0.05)  # polls a condition: the killed processes are gone
 
 
 # --- the node -----------------------------------------------------------------------------------
