@@ -59,16 +59,16 @@ class CaptureSession:
         self.announced = False
 
     def on_depth(self, msg: Any) -> None:
-        with self.lock:
-            first = self.depth is None
-            self.depth = msg
-        if first:
-            self._announce()
+        self._keep("depth", msg)
 
     def on_rgb(self, msg: Any) -> None:
+        self._keep("rgb", msg)
+
+    def _keep(self, kind: str, msg: Any) -> None:
+        """The newest message of a kind; the first of each is announced."""
         with self.lock:
-            first = self.rgb is None
-            self.rgb = msg
+            first = getattr(self, kind) is None
+            setattr(self, kind, msg)
         if first:
             self._announce()
 

@@ -22,16 +22,7 @@ from data.files.labels import read_corners_csv
 from data.files.layout import SampleFiles, list_samples
 from data.files.opencv import cv2
 from data.samples import transforms as T
-from data.samples.preprocess import (  # noqa: F401 (the normalisation's names are also read from here)
-    DEPTH_NORMS,
-    HEIGHT_RANGE_M,
-    PreprocessSpec,
-    crop_and_normalise,
-    normalise_depth,
-    preprocess,
-    table_plane,
-    table_plane_inverse,
-)
+from data.samples.preprocess import PreprocessSpec, crop_and_normalise, preprocess
 from data.samples.targets import SIGMA, gaussian_heatmap
 
 

@@ -274,7 +274,7 @@ def test_natural_order_and_errors(tmp_path):
 
 
 def test_height_normalisation_removes_a_tilted_table():
-    from data.samples.dataset import HEIGHT_RANGE_M, normalise_depth
+    from data.samples.preprocess import HEIGHT_RANGE_M, normalise_depth
 
     r, c = np.mgrid[0:120, 0:160]
     depth = (1.5 + 0.001 * r + 0.0005 * c).astype(np.float32)  # a tilted table

@@ -11,7 +11,8 @@ import pytest
 from data.files.crop import DEFAULT_CROP
 from data.files.errors import DatasetError
 from data.files.labels import read_corners_csv
-from data.samples.dataset import augment, normalise_depth, table_plane_inverse
+from data.samples.dataset import augment
+from data.samples.preprocess import normalise_depth, table_plane_inverse
 from data.synthetic.generate import GenParams, generate, generate_sample
 from data.synthetic.mix import mix
 from data.synthetic.render import Camera
