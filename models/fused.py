@@ -33,9 +33,12 @@ from models.hourglass import Hourglass, Residual, StackedHourglass
 CL = torch.channels_last
 
 
-def available() -> bool:
-    """oneDNN (mkldnn) with the fused convolution operators inductor uses: CPU builds of torch >= 2.1."""
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+def available(dtype: torch.dtype = torch.bfloat16) -> bool:
+    """oneDNN (mkldnn) with the fused convolution operators inductor uses (CPU builds of torch >= 2.1), and for
+    bf16 a CPU whose oneDNN has a bf16 path (AVX512BW/VL/DQ or AVX-NE-CONVERT: an AVX2-only CPU has none)."""
+    if not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")):
+        return False
+    return dtype != torch.bfloat16 or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 class _Conv:
@@ -172,8 +175,10 @@ class FusedHourglass:
     """Inference callable of a StackedHourglass with fused oneDNN convolutions (see the module doc)."""
 
     def __init__(self, model: StackedHourglass, dtype: torch.dtype = torch.bfloat16):
-        if not available():
-            raise RuntimeError("the fused fast path needs torch with oneDNN (mkldnn) on the CPU")
+        if not available(dtype):
+            raise RuntimeError(f"the fused fast path in {dtype} needs torch with oneDNN (mkldnn) on the CPU"
+                               + (" and a CPU with a oneDNN bf16 path (AVX512BW/VL/DQ or AVX-NE-CONVERT)"
+                                  if dtype == torch.bfloat16 else ""))
         m = fold_batchnorm(model.cpu()).eval()
         self.dtype = dtype
         self.lift = None if m.lift is None else _Conv.of(m.lift, dtype)

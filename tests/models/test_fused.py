@@ -17,7 +17,11 @@ from models.hourglass import StackedHourglass
 from tests.helpers.cli import ROOT
 from utils.heatmaps.peaks import find_peaks, find_peaks_torch
 
-pytestmark = pytest.mark.skipif(not fused.available(), reason="needs torch with oneDNN (mkldnn)")
+pytestmark = pytest.mark.skipif(not fused.available(torch.float32), reason="needs torch with oneDNN (mkldnn)")
+needs_bf16 = pytest.mark.skipif(not fused.available(torch.bfloat16),
+                                reason="this CPU's oneDNN has no bf16 path (AVX512BW/VL/DQ or AVX-NE-CONVERT)")
+# what the detector runs here (utils.live.inference.torch_network at --precision auto): bf16 where the CPU has it
+AUTO = torch.bfloat16 if fused.available(torch.bfloat16) else torch.float32
 
 SHIPPED = ROOT / "checkpoints" / "best_ckpt" / "model.pth"
 DATA = Path(os.environ.get("TOWEL_DATA_DIR", ROOT / "data"))
@@ -75,6 +79,39 @@ def test_blocks_with_non_positive_batchnorm_scales_keep_batchnorm() -> None:
     _close_fp32(m, torch.randn(1, 3, 64, 64))
 
 
+def test_available_says_whether_this_cpu_runs_bf16() -> None:
+    """bf16 only where oneDNN has a bf16 path (an AVX2-only CPU fails at the first weight reorder); fp32 anywhere."""
+    assert fused.available(torch.float32)
+    assert fused.available(torch.bfloat16) == bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    if not fused.available(torch.bfloat16):
+        with pytest.raises(RuntimeError, match="bf16 path"):
+            fused.FusedHourglass(_trained_like(), torch.bfloat16)
+
+
+def test_detector_network_runs_the_fused_path_at_its_precision(monkeypatch) -> None:
+    """torch_network on the CPU: fp32 and (where supported) bf16 go through FusedHourglass in that dtype."""
+    from utils.live import inference
+
+    built = []
+    real = fused.FusedHourglass
+
+    def spy(model, dtype=torch.bfloat16):
+        built.append(dtype)
+        return real(model, dtype)
+    monkeypatch.setattr(fused, "FusedHourglass", spy)
+    m = _trained_like(4)
+    x = torch.rand(1, 3, 64, 64)
+    out = inference.torch_network(m, "fp32", torch.device("cpu"))(x)
+    assert built == [torch.float32]
+    with torch.no_grad():
+        ref = m(x, last_only=True)[-1]
+    torch.testing.assert_close(out, ref, atol=1e-5 * float(ref.abs().max()), rtol=1e-4)
+    if fused.available(torch.bfloat16):
+        inference.torch_network(m, "bf16", torch.device("cpu"))(x)
+        assert built[-1] == torch.bfloat16
+
+
+@needs_bf16
 def test_bf16_fused_within_tolerance_of_fp32_and_channels_last_throughout() -> None:
     m = _trained_like(3, features=32)
     x = torch.rand(2, 3, 128, 128)
@@ -96,7 +133,8 @@ def _val_batches(cfg):
 @pytest.mark.skipif(not (DATA / "val_dataset").is_dir(), reason="no default dataset (bash data/get_dataset.sh, "
                                                                   "or TOWEL_DATA_DIR=its folder)")
 def test_shipped_model_fast_path_over_the_validation_split() -> None:
-    """fp32 model against the fused bf16 path on the 88 validation images: the same report metrics, F1
+    """fp32 model against the fused path at --precision auto (bf16 where the CPU has it, else fp32) on the 88
+    validation images: the same report metrics, F1
     counts within one corner; the same top-4 peaks except near-ties (fp32 values within 0.5%) and flat
     tops (moved at most 3 input px); heatmaps within 0.05 of the fp32 ones (the heatmap's peak is 1); and
     on both, the batched
@@ -110,7 +148,7 @@ def test_shipped_model_fast_path_over_the_validation_split() -> None:
     cfg = Config.of(data_dir=str(DATA))
     model, _ = load_for_inference(str(SHIPPED), cfg, set())
     model.eval()
-    net = fused.FusedHourglass(model)
+    net = fused.FusedHourglass(model, AUTO)
     ev = EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px)
     md = ev.min_distance * cfg.data.input_size / 495
     peaks = {"fp32": [], "fast": []}

@@ -152,8 +152,9 @@ def prepare(depth_m: np.ndarray, rgb: np.ndarray | None, spec: InputSpec) -> Pre
 def torch_network(model: torch.nn.Module, precision: str, device: torch.device, compile: bool = False) -> Network:
     """Callable running the last stack of ``model`` under inference mode and autocast.
 
-    bf16 on the CPU runs the eager fast path instead (``models.fused.FusedHourglass``: BatchNorm folded,
-    oneDNN-fused convolutions, fp32 heads). ``compile``: the folded model through ``torch.compile``
+    bf16 and fp32 on the CPU run the eager fast path instead (``models.fused.FusedHourglass``: BatchNorm
+    folded, oneDNN-fused convolutions, fp32 heads; bf16 only where the CPU's oneDNN has a bf16 path).
+    ``compile``: the folded model through ``torch.compile``
     (``utils.runtime.compiled_inference``); the first frame then takes tens of seconds.
     """
     from models.folding import inference_kwargs
@@ -165,9 +166,12 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
     from models import fused
     from models.hourglass import StackedHourglass
 
-    if precision == "bf16" and device.type == "cpu" and isinstance(model, StackedHourglass) and fused.available():
-        # the eager fast path: BatchNorm folded, oneDNN-fused convolutions, bf16 channels_last, fp32 heads
-        net = fused.FusedHourglass(model.eval())
+    dtype = {"bf16": torch.bfloat16, "fp32": torch.float32}.get(precision)
+    if dtype is not None and device.type == "cpu" and isinstance(model, StackedHourglass) and fused.available(dtype):
+        # the eager fast path: BatchNorm folded, oneDNN-fused convolutions, channels_last, fp32 heads; in fp32
+        # (CPUs without native bf16) it is the same function as the model to fp32 rounding, 27% faster at 495
+        # on an AVX2 EPYC (2 threads: 1016 against 1384 ms)
+        net = fused.FusedHourglass(model.eval(), dtype)
         return lambda x: net(x)[-1]
     mem = memory_format(precision, device)
     model = model.eval().to(device).to(memory_format=mem)

@@ -24,7 +24,15 @@ import torch
 
 from models.folding import fold_batchnorm, inference_kwargs
 from models.hourglass import StackedHourglass, build_model
-from utils.runtime import cpu_has_fast_bf16, cpu_info, cpu_info_field, cpu_model, resident_mib, resolve_precision
+from utils.runtime import (
+    DTYPES,
+    cpu_has_fast_bf16,
+    cpu_info,
+    cpu_info_field,
+    cpu_model,
+    resident_mib,
+    resolve_precision,
+)
 from utils.training.epoch import heatmap_loss, optimizer_step
 
 FULL_MODEL = {"channels": "dec", "depth": True, "stacks": 2, "blocks": 1, "features": 256, "joints": 1}
@@ -86,7 +94,7 @@ def peer_input(size: int) -> int:
 def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.device) -> Callable[[], object]:
     """One batch-1 inference call. Modes: fp32; bf16/fp16 (autocast, channels_last, as evaluate runs);
     fast (BatchNorm folded, weights and input in bf16 (CPU) / fp16 (CUDA), channels_last); fused (CPU:
-    ``models.fused.FusedHourglass``, what the detector runs in bf16; None for the peer); compiled."""
+    ``models.fused.FusedHourglass`` at ``--precision auto``, what the detector runs; None for the peer); compiled."""
     m = copy.deepcopy(model).eval().to(device)
     x = torch.randn(1, 3, size, size, device=device)
     kw = inference_kwargs(m)  # ours runs as the detector does: the last stack's heatmap only
@@ -111,12 +119,13 @@ def forward_fn(model: torch.nn.Module, size: int, mode: str, device: torch.devic
             return None
         run_c.compile_s = time.perf_counter() - t0
         return run_c
-    if mode == "fused":  # the eager CPU fast path (models.fused): ours only
+    if mode == "fused":  # the eager CPU fast path (models.fused) at the detector's --precision auto: ours only
         from models.fused import FusedHourglass, available
 
-        if not isinstance(m, StackedHourglass) or device.type != "cpu" or not available():
+        dtype = DTYPES[resolve_precision("auto", device)]
+        if not isinstance(m, StackedHourglass) or device.type != "cpu" or not available(dtype):
             return None
-        net_f = FusedHourglass(m)
+        net_f = FusedHourglass(m, dtype)
 
         def run_fused():
             return net_f(x)
@@ -189,7 +198,8 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
         flops = count_flops(ours, size)
         pflops = count_flops(peer, psize) if peer is not None else None
         if device.type == "cpu":
-            modes = ["fp32", "bf16", "fast", "fused"]
+            # without native bf16 (an AVX2-only CPU) bf16 is emulated, 6x slower than fp32: those rows are left out
+            modes = ["fp32", "bf16", "fast", "fused"] if auto == "bf16" else ["fp32", "fused"]
         else:
             modes = ["fp32", "fp16", "bf16", "fast"] if torch.cuda.is_bf16_supported() else ["fp32", "fp16", "fast"]
         if args.compile:
@@ -220,13 +230,14 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
             note = "peer input padded to a multiple of 64" if who == "peer" and s != size else ""
             if mode == "compiled":
                 note = "; ".join(x for x in (note, f"compiled in {fns[k].compile_s:.0f} s") if x)
-            prec = {"fast": f"{half} folded", "fused": "bf16 fused", "compiled": f"{auto} compiled"}.get(mode, mode)
+            prec = {"fast": f"{half} folded", "fused": f"{auto} fused", "compiled": f"{auto} compiled"}.get(mode, mode)
             gf = fl / (m / 1e3) / 1e9 if fl else None
             rows.append(Row("inference", f"{who} {prec}", s, 1, prec, m, p, len(t), gf, "GFLOP/s", note,
                             {"gflop": fl / 1e9 if fl else None}))
         for mode in modes:
             base = "peer fp16" if mode == "fast" and device.type == "cuda" else (
-                "peer bf16" if mode in ("fast", "fused") else f"peer {mode}")  # compiled: the compiled peer
+                "peer bf16" if mode == "fast" else f"peer {auto}" if mode == "fused" else f"peer {mode}")
+            # compiled: the compiled peer; fused: the peer's autocast at the same precision
             if base in med and f"ours {mode}" in med:
                 r = med[f"ours {mode}"] / med[base]
                 rows.append(Row("inference", f"ours/peer {mode}", size, 1, mode, math_nan(), math_nan(), 0, r,
@@ -260,7 +271,9 @@ def train_step_fn(size: int, batch: int, precision: str, device: torch.device,
 
 def bench_training(args, device: torch.device, rows: list[Row]) -> dict:
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    precs = ["fp32", "bf16"] if device.type == "cpu" else ["fp32", "fp16", "bf16"]
+    # bf16 on a CPU without native bf16 is emulated (an AVX2 EPYC: an inference 6x slower than fp32): left out
+    precs = (["fp32", "bf16"] if cpu_has_fast_bf16() else ["fp32"]) if device.type == "cpu" else ["fp32", "fp16",
+                                                                                                   "bf16"]
     rates = {}
     for size in args.train_sizes:
         for batch in (1, 4):
@@ -444,11 +457,13 @@ def _progress(rows: list[Row]) -> None:
 
 
 def cpu_peak_gflops(cores: int) -> dict:
-    """Theoretical peak from the clock: 64 fp32 FLOP/cycle/core (2 AVX-512 FMA units, an assumption)
-    and 1024 bf16 FLOP/cycle/core with AMX."""
+    """Theoretical peak from the clock: fp32 FLOP/cycle/core of 2 FMA units (an assumption) 512 bits wide with
+    AVX-512 (64), 256 with AVX2 (32), and 1024 bf16 FLOP/cycle/core with AMX."""
     ghz = float(cpu_info_field("cpu MHz") or 0) / 1e3
-    return {"ghz": ghz, "fp32": cores * ghz * 64,
-            "bf16_amx": cores * ghz * 1024 if "amx_bf16" in cpu_info() else None}
+    flags = cpu_info()
+    per_cycle = 64 if "avx512f" in flags else 32 if "avx2" in flags else 16
+    return {"ghz": ghz, "fp32": cores * ghz * per_cycle,
+            "bf16_amx": cores * ghz * 1024 if "amx_bf16" in flags else None}
 
 
 ISSUE16 = {  # issue 16's targets (the README's speed section)
@@ -461,9 +476,11 @@ ISSUE16 = {  # issue 16's targets (the README's speed section)
 }
 
 
-def check_targets(rows: list[Row]) -> list[dict]:
+def check_targets(rows: list[Row], auto: str | None = None) -> list[dict]:
     """Issue 16's targets, each MET, MISSED or not measured in this run, with the peer's figure beside ours
-    where the peer runs the same thing, then the memory targets."""
+    where the peer runs the same thing, then the memory targets. ``auto``: what ``--precision auto`` is on the
+    measuring CPU (bf16 with native bf16, else fp32; default: this one's), the precision of the eager, compiled
+    and fused rows judged."""
     def get(section, case, size, batch=None, prec=None):
         for r in rows:
             if (r.section == section and r.case == case and r.input == size and (batch is None or r.batch == batch)
@@ -481,10 +498,12 @@ def check_targets(rows: list[Row]) -> list[dict]:
 
     out = []
     t = ISSUE16
+    auto = auto or resolve_precision("auto", torch.device("cpu"))
     tr = get("training", "ours step", 256, 4, "bf16")
     out.append(target(f"training step 256, batch 4, bf16, 256 features >= {t['train']:g} samples/s",
                       tr.value if tr else None, lambda v: v >= t["train"], "samples/s",
-                      note="" if tr else "no bf16 training row"))
+                      note="" if tr else "no bf16 training row" + (" (no native bf16 on this CPU)"
+                                                                   if auto != "bf16" else "")))
     step = get("training", f"recipe step ({RECIPE['features']} features)", RECIPE["input"], RECIPE["batch"])
     ev = get("training", f"recipe eval batch ({RECIPE['features']} features)", RECIPE["input"], RECIPE["batch"])
     load = get("data", "loader workers=0", RECIPE["input"], RECIPE["batch"])
@@ -495,13 +514,11 @@ def check_targets(rows: list[Row]) -> list[dict]:
     out.append(target(f"epoch of the shipped recipe (312 + 88 samples, 256 px, 128 features, batch 4) <= "
                       f"{t['epoch']:g} s (estimate: steps + validation + loader, serial)", epoch,
                       lambda v: v <= t["epoch"], "s", note="" if load else "loader not measured: left out"))
-    fast = cpu_has_fast_bf16()
-    eager = get("inference", "ours bf16 fused", 495) or get("inference", "ours bf16 folded" if fast else "ours fp32",
-                                                            495)
+    eager = get("inference", f"ours {auto} fused", 495) or get(
+        "inference", "ours bf16 folded" if auto == "bf16" else "ours fp32", 495)
     out.append(target(f"inference 495, eager, --precision auto, folded <= {t['eager']:g} ms",
                       eager.median_ms if eager else None, lambda v: v <= t["eager"], "ms",
-                      peer_ms("bf16", 495), eager.case if eager else "no 495 inference rows"))
-    auto = resolve_precision("auto", torch.device("cpu"))
+                      peer_ms(auto, 495), eager.case if eager else "no 495 inference rows"))
     comp = get("inference", f"ours {auto} compiled", 495)
     out.append(target(f"inference 495, --compile <= {t['compiled']:g} ms", comp.median_ms if comp else None,
                       lambda v: v <= t["compiled"], "ms", peer_ms(f"{auto} compiled", 495),
@@ -509,13 +526,15 @@ def check_targets(rows: list[Row]) -> list[dict]:
     for mode, what in (("bf16", "autocast both"), ("fused", "ours fused, the peer autocast")):
         # the peer needs a multiple of 64: 512 (full run) and 256 are the same input for both
         r = get("inference", f"ours/peer {mode}", 512) or get("inference", f"ours/peer {mode}", 256)
-        ours = r and get("inference", "ours bf16 fused" if mode == "fused" else "ours bf16", r.input)
+        ours = r and get("inference", f"ours {auto} fused" if mode == "fused" else "ours bf16", r.input)
         # the peer's time in the same group of rows as the ratio (at 512 the 495 group also has a peer row)
         peer = f"ours {ours.median_ms:.1f} ms, peer {ours.median_ms / r.value:.1f} ms" if ours else ""
-        out.append(target(f"ours/peer eager bf16 ({what}) at {r.input if r else 512} <= {t['ratio']:g}",
-                          r.value if r else None, lambda v: v <= t["ratio"], "ratio", peer,
-                          "" if r else "no peer (pip install pytorch-stacked-hourglass)" if any(
-                              x.section == "inference" for x in rows) else "inference rows not run"))
+        why = ("no native bf16 on this CPU: bf16 rows left out" if mode == "bf16" and auto != "bf16"
+               else "no peer (pip install pytorch-stacked-hourglass)" if any(x.section == "inference" for x in rows)
+               else "inference rows not run")
+        prec = "bf16" if mode == "bf16" else auto
+        out.append(target(f"ours/peer eager {prec} ({what}) at {r.input if r else 512} <= {t['ratio']:g}",
+                          r.value if r else None, lambda v: v <= t["ratio"], "ratio", peer, "" if r else why))
     pk = get("peaks", "peaks, max-pool NMS (batched)", 495)
     ref = get("peaks", "peaks, numpy reference", 495)
     out.append(target(f"peak finding at 495, batched, per image <= {t['peaks']:g} ms", pk.median_ms if pk else None,
@@ -537,8 +556,8 @@ def format_target(t: dict) -> str:
 
 def format_table(rows: list[Row], meta: dict, targets: list[dict]) -> str:
     peak = meta.get("cpu_peak_gflops") or {}
-    peak_txt = (f"  peak (from the clock) fp32 {peak['fp32']:.0f} GFLOP/s, AMX bf16 {peak['bf16_amx']:.0f} GFLOP/s"
-                if peak.get("fp32") and peak.get("bf16_amx") else "")
+    peak_txt = (f"  peak (from the clock) fp32 {peak['fp32']:.0f} GFLOP/s" if peak.get("fp32") else "") + (
+        f", AMX bf16 {peak['bf16_amx']:.0f} GFLOP/s" if peak.get("fp32") and peak.get("bf16_amx") else "")
     lines = [f"benchmark {meta['date']}  {meta['cpu']}  torch {meta['torch']}  threads {meta['threads']}  "
              f"device {meta['device']}  load average {meta['load_before']} -> {meta['load_after']}{peak_txt}",
              "",

@@ -34,7 +34,7 @@ def _rows(eager_ms: float, ratio: float, peaks_ms: float) -> list[Row]:
 
 
 def test_each_issue16_target_is_judged_with_the_peer_beside() -> None:
-    ts = {t["target"].split(" <=")[0].split(" >=")[0]: t for t in check_targets(_rows(85.0, 0.79, 0.4))}
+    ts = {t["target"].split(" <=")[0].split(" >=")[0]: t for t in check_targets(_rows(85.0, 0.79, 0.4), auto="bf16")}
     assert len(ts) == 7
     train = ts["training step 256, batch 4, bf16, 256 features"]
     assert train["met"] is False and train["measured"] == 6.0
@@ -54,15 +54,36 @@ def test_each_issue16_target_is_judged_with_the_peer_beside() -> None:
 
 
 def test_limits_are_the_issues_and_unmeasured_targets_say_so() -> None:
-    ts = check_targets(_rows(90.5, 0.81, 2.01))
+    ts = check_targets(_rows(90.5, 0.81, 2.01), auto="bf16")
     judged = {t["target"].split(" <=")[0]: t["met"] for t in ts}
     assert judged["inference 495, eager, --precision auto, folded"] is False
     assert judged["ours/peer eager bf16 (ours fused, the peer autocast) at 512"] is False
     assert judged["peak finding at 495, batched, per image"] is False
-    assert check_targets(_rows(90.0, 0.8, 2.0))[2]["met"] is True  # the limits themselves are met
+    assert check_targets(_rows(90.0, 0.8, 2.0), auto="bf16")[2]["met"] is True  # the limits themselves are met
     empty = check_targets([])
     assert len(empty) == 7 and all(t["met"] is None for t in empty)
     assert all(format_target(t).startswith("- NOT RUN") for t in empty)
+
+
+def test_a_cpu_without_native_bf16_is_judged_on_its_fp32_rows() -> None:
+    """--precision auto is fp32 there: the eager and compiled targets read the fp32 fused / compiled rows, the
+    fused ratio is against the peer's fp32, and the bf16 targets say why they were not run."""
+    rows = [_row("inference", "ours fp32", 495, ms=1400.0, prec="fp32"),
+            _row("inference", "peer fp32", 512, ms=1450.0, prec="fp32"),
+            _row("inference", "ours fp32 fused", 495, ms=1000.0, prec="fp32 fused"),
+            _row("inference", "ours fp32 compiled", 495, ms=700.0, prec="fp32 compiled"),
+            _row("inference", "peer fp32 compiled", 512, ms=720.0, prec="fp32 compiled"),
+            _row("inference", "ours fp32 fused", 512, ms=1100.0, prec="fp32 fused"),
+            _row("inference", "ours/peer fused", 512, 1100 / 1450, prec="fused")]
+    ts = {t["target"].split(" <=")[0].split(" >=")[0]: t for t in check_targets(rows, auto="fp32")}
+    eager = ts["inference 495, eager, --precision auto, folded"]
+    assert eager["measured"] == 1000.0 and eager["met"] is False and "peer fp32 at 512: 1450.0 ms" in eager["peer"]
+    assert ts["inference 495, --compile"]["measured"] == 700.0
+    assert "peer fp32 compiled at 512: 720.0 ms" in ts["inference 495, --compile"]["peer"]
+    fused = ts["ours/peer eager fp32 (ours fused, the peer autocast) at 512"]
+    assert fused["met"] is True and "ours 1100.0 ms" in fused["peer"]
+    assert "no native bf16" in ts["ours/peer eager bf16 (autocast both) at 512"]["note"]
+    assert "no native bf16" in ts["training step 256, batch 4, bf16, 256 features"]["note"]
 
 
 def test_partial_run_of_peaks_prints_the_table(capsys) -> None:
