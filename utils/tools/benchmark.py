@@ -523,7 +523,8 @@ def check_targets(rows: list[Row], auto: str | None = None) -> list[dict]:
     out.append(target(f"inference 495, --compile <= {t['compiled']:g} ms", comp.median_ms if comp else None,
                       lambda v: v <= t["compiled"], "ms", peer_ms(f"{auto} compiled", 495),
                       "" if comp else "compiled rows not run (--quick: add --compile)"))
-    for mode, what in (("bf16", "autocast both"), ("fused", "ours fused, the peer autocast")):
+    for mode, what in (("bf16", "autocast both"),
+                       ("fused", "ours fused, the peer autocast" if auto == "bf16" else "ours fused, the peer plain")):
         # the peer needs a multiple of 64: 512 (full run) and 256 are the same input for both
         r = get("inference", f"ours/peer {mode}", 512) or get("inference", f"ours/peer {mode}", 256)
         ours = r and get("inference", f"ours {auto} fused" if mode == "fused" else "ours bf16", r.input)
@@ -596,12 +597,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     a.warmup = 2
     if a.compile is None:
         a.compile = not a.quick
+    # the memory probe's precision: bf16 only with native bf16 (emulated, its 2 steps took 286 s on an AVX2 EPYC)
+    fast_bf16 = cpu_has_fast_bf16()
     if a.quick:
         a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 256], [256], 10, 10
-        a.mem_precisions, a.mem_steps, a.loader_samples = ["bf16"], 2, 44
+        a.mem_precisions, a.mem_steps, a.loader_samples = ["bf16" if fast_bf16 else "fp32"], 2, 44
     else:
         a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 512, 256], [495, 256], 20, 10
-        a.mem_precisions, a.mem_steps, a.loader_samples = ["fp32", "bf16"], 3, 44
+        a.mem_precisions, a.mem_steps, a.loader_samples = ["fp32", "bf16"] if fast_bf16 else ["fp32"], 3, 44
     if a.only_sizes:
         a.sizes = [int(v) for v in a.only_sizes.split(",")]
     a.sections = set(a.only.split(",")) if a.only else set(SECTIONS)

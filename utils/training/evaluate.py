@@ -15,7 +15,7 @@ from utils.builders import data_config, load_for_inference, make_dataset, make_l
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line
-from utils.runtime import memory_format, pick_device, resolve_precision
+from utils.runtime import emulated_bf16_warning, memory_format, pick_device, resolve_precision
 from utils.training.epoch import EvalResult, EvalSettings, evaluate
 from utils.visualize import heatmap_to_image_frame, output_panel
 
@@ -83,6 +83,8 @@ def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
     validate_config(cfg, {k: f"from {cfg.run.ckpt}" for k in (*MODEL_KEYS, *DATA_KEYS) if k not in given})
     device = pick_device(cfg.run.device)
     precision = resolve_precision(cfg.run.precision, device)
+    if note := emulated_bf16_warning(precision, device):
+        print(note, file=sys.stderr)
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
     return Evaluator(cfg, model, device, precision, mem, EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold,

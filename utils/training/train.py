@@ -30,7 +30,7 @@ from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint,
 from utils.config import Config
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line, precisions
-from utils.runtime import memory_format, needs_grad_scaler, pick_device, resolve_precision
+from utils.runtime import emulated_bf16_warning, memory_format, needs_grad_scaler, pick_device, resolve_precision
 from utils.training import distributed as ddp
 from utils.training.epoch import EvalSettings, evaluate, train_one_epoch
 
@@ -277,6 +277,8 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     dctx, device = ddp.init_distributed(device)
     show_progress = show_progress and dctx.is_main
     precision = resolve_precision(cfg.run.precision, device)
+    if dctx.is_main and (note := emulated_bf16_warning(precision, device)):
+        print(note, file=sys.stderr)
     seed_everything(cfg.train.seed)
     train_ds = make_dataset(cfg, "train", train=True)
     val_ds = make_dataset(cfg, "val", train=False)

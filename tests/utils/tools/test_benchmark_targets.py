@@ -80,7 +80,7 @@ def test_a_cpu_without_native_bf16_is_judged_on_its_fp32_rows() -> None:
     assert eager["measured"] == 1000.0 and eager["met"] is False and "peer fp32 at 512: 1450.0 ms" in eager["peer"]
     assert ts["inference 495, --compile"]["measured"] == 700.0
     assert "peer fp32 compiled at 512: 720.0 ms" in ts["inference 495, --compile"]["peer"]
-    fused = ts["ours/peer eager fp32 (ours fused, the peer autocast) at 512"]
+    fused = ts["ours/peer eager fp32 (ours fused, the peer plain) at 512"]
     assert fused["met"] is True and "ours 1100.0 ms" in fused["peer"]
     assert "no native bf16" in ts["ours/peer eager bf16 (autocast both) at 512"]["note"]
     assert "no native bf16" in ts["training step 256, batch 4, bf16, 256 features"]["note"]
