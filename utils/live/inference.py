@@ -169,8 +169,8 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
     dtype = {"bf16": torch.bfloat16, "fp32": torch.float32}.get(precision)
     if dtype is not None and device.type == "cpu" and isinstance(model, StackedHourglass) and fused.available(dtype):
         # the eager fast path: BatchNorm folded, oneDNN-fused convolutions, channels_last, fp32 heads; in fp32
-        # (CPUs without native bf16) it is the same function as the model to fp32 rounding, 23% faster at 495
-        # on an AVX2 EPYC (the benchmark, 2 threads: 669 against 874 ms)
+        # (CPUs without native bf16) it is the same function as the model to fp32 rounding, and at 495 on an AVX2
+        # EPYC as fast as --compile (results/benchmark-epyc-avx2.md: 637 ms; the plain model 922 ms)
         net = fused.FusedHourglass(model.eval(), dtype)
         return lambda x: net(x)[-1]
     mem = memory_format(precision, device)
