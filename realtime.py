@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="inference engine")
     ap.add_argument("--onnx", default=None, help="ONNX model for --backend onnx (python -m utils.live.export)")
     ap.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
-                    help="torch backend: bf16 autocast + channels_last on CPUs with native bf16; fp16/bf16 on CUDA")
+                    help="torch backend: on the CPU the fused fast path (models/fused.py) in bf16 where the CPU has "
+                         "native bf16, else fp32; fp16/bf16 autocast on CUDA")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="torch backend device (auto: CUDA when present)")
     ap.add_argument("--compile", action="store_true",

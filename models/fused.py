@@ -1,7 +1,8 @@
 """Eager CPU inference fast path of the stacked hourglass: fused oneDNN convolutions, no torch.compile.
 
 Built from a trained :class:`~models.hourglass.StackedHourglass` (any size), it computes the same
-network with fewer memory passes, all in bf16 channels_last (no layout flips) except the heatmap heads:
+network with fewer memory passes, all in bf16 (or fp32, on CPUs without native bf16) channels_last (no layout
+flips) except the heatmap heads:
 
 - every BatchNorm that follows a convolution is folded into it (``fold_batchnorm``);
 - each ReLU that follows a convolution runs inside it (oneDNN post-op), and so does each residual
@@ -23,6 +24,8 @@ network with fewer memory passes, all in bf16 channels_last (no layout flips) ex
 
 from __future__ import annotations
 
+import platform
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -34,9 +37,14 @@ CL = torch.channels_last
 
 
 def available(dtype: torch.dtype = torch.bfloat16) -> bool:
-    """oneDNN (mkldnn) with the fused convolution operators inductor uses (CPU builds of torch >= 2.1), and for
-    bf16 a CPU whose oneDNN has a bf16 path (AVX512BW/VL/DQ or AVX-NE-CONVERT: an AVX2-only CPU has none)."""
-    if not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")):
+    """oneDNN (mkldnn) with the fused convolution operators inductor uses (CPU builds of torch >= 2.1) on an x86
+    CPU, and for bf16 one whose oneDNN has a bf16 path (AVX512BW/VL/DQ or AVX-NE-CONVERT: an AVX2-only CPU has
+    none). Not on Arm: there oneDNN runs on the Arm Compute Library, which has refused fused post-ops and
+    fallen back to reference kernels; the plain model runs instead."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    if not (torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
+            and hasattr(torch.ops.mkldnn, "_convolution_pointwise")):
         return False
     return dtype != torch.bfloat16 or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 

@@ -16,12 +16,14 @@ from models import fused
 from models.hourglass import StackedHourglass
 from tests.helpers.cli import ROOT
 from utils.heatmaps.peaks import find_peaks, find_peaks_torch
+from utils.runtime import DTYPES, resolve_precision
 
 pytestmark = pytest.mark.skipif(not fused.available(torch.float32), reason="needs torch with oneDNN (mkldnn)")
 needs_bf16 = pytest.mark.skipif(not fused.available(torch.bfloat16),
                                 reason="this CPU's oneDNN has no bf16 path (AVX512BW/VL/DQ or AVX-NE-CONVERT)")
-# what the detector runs here (utils.live.inference.torch_network at --precision auto): bf16 where the CPU has it
-AUTO = torch.bfloat16 if fused.available(torch.bfloat16) else torch.float32
+# what the detector runs here at --precision auto: bf16 where the CPU has native bf16 (an AVX-512 CPU without
+# AVX512-BF16 has a oneDNN bf16 path, emulated, and runs fp32)
+AUTO = DTYPES[resolve_precision("auto", torch.device("cpu"))]
 
 SHIPPED = ROOT / "checkpoints" / "best_ckpt" / "model.pth"
 DATA = Path(os.environ.get("TOWEL_DATA_DIR", ROOT / "data"))
@@ -81,7 +83,6 @@ def test_blocks_with_non_positive_batchnorm_scales_keep_batchnorm() -> None:
 
 def test_available_says_whether_this_cpu_runs_bf16() -> None:
     """bf16 only where oneDNN has a bf16 path (an AVX2-only CPU fails at the first weight reorder); fp32 anywhere."""
-    assert fused.available(torch.float32)
     assert fused.available(torch.bfloat16) == bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     if not fused.available(torch.bfloat16):
         with pytest.raises(RuntimeError, match="bf16 path"):
@@ -106,9 +107,20 @@ def test_detector_network_runs_the_fused_path_at_its_precision(monkeypatch) -> N
     with torch.no_grad():
         ref = m(x, last_only=True)[-1]
     torch.testing.assert_close(out, ref, atol=1e-5 * float(ref.abs().max()), rtol=1e-4)
+    bf16 = inference.torch_network(m, "bf16", torch.device("cpu"))(x)
     if fused.available(torch.bfloat16):
-        inference.torch_network(m, "bf16", torch.device("cpu"))(x)
         assert built[-1] == torch.bfloat16
+    else:  # where the fused bf16 path used to crash: autocast runs instead
+        assert built == [torch.float32]
+    assert bf16.dtype == torch.float32 and bf16.shape == out.shape and torch.isfinite(bf16).all()
+
+
+def test_not_on_arm(monkeypatch) -> None:
+    """oneDNN on Arm runs on the Arm Compute Library, which has refused fused post-ops: the plain model there."""
+    import platform
+
+    monkeypatch.setattr(platform, "machine", lambda: "aarch64")
+    assert not fused.available(torch.float32) and not fused.available(torch.bfloat16)
 
 
 @needs_bf16

@@ -198,7 +198,7 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
         flops = count_flops(ours, size)
         pflops = count_flops(peer, psize) if peer is not None else None
         if device.type == "cpu":
-            # without native bf16 (an AVX2-only CPU) bf16 is emulated, 6x slower than fp32: those rows are left out
+            # without native bf16 (an AVX2-only CPU) bf16 is emulated, 8x slower than fp32: those rows are left out
             modes = ["fp32", "bf16", "fast", "fused"] if auto == "bf16" else ["fp32", "fused"]
         else:
             modes = ["fp32", "fp16", "bf16", "fast"] if torch.cuda.is_bf16_supported() else ["fp32", "fp16", "fast"]
@@ -207,7 +207,10 @@ def bench_inference(args, device: torch.device, rows: list[Row], tmp: Path) -> N
         fns, info = {}, {}
         for mode in modes:
             f = forward_fn(ours, size, mode, device)
-            if f is None:  # the compiled path failed (reported): no compiled rows
+            if f is None:  # the compiled path failed (reported), or the fused one is not available here
+                if mode == "fused":
+                    print("note: no fused rows (models.fused.available is False for --precision auto here)",
+                          file=sys.stderr)
                 continue
             fns[f"ours {mode}"] = f
             info[f"ours {mode}"] = ("ours", mode, size, flops)
@@ -271,7 +274,7 @@ def train_step_fn(size: int, batch: int, precision: str, device: torch.device,
 
 def bench_training(args, device: torch.device, rows: list[Row]) -> dict:
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    # bf16 on a CPU without native bf16 is emulated (an AVX2 EPYC: an inference 6x slower than fp32): left out
+    # bf16 on a CPU without native bf16 is emulated (an AVX2 EPYC: an inference 8x slower than fp32): left out
     precs = (["fp32", "bf16"] if cpu_has_fast_bf16() else ["fp32"]) if device.type == "cpu" else ["fp32", "fp16",
                                                                                                    "bf16"]
     rates = {}
@@ -471,7 +474,7 @@ ISSUE16 = {  # issue 16's targets (the README's speed section)
     "epoch": 15.0,  # an epoch of the shipped recipe, data and validation included: s, at most
     "eager": 90.0,  # inference 495, eager, --precision auto, folded: ms, at most
     "compiled": 60.0,  # inference 495, --compile: ms, at most
-    "ratio": 0.8,  # ours / peer, eager bf16, same input and precision: at most
+    "ratio": 0.8,  # ours / peer, eager at --precision auto (bf16 with native bf16), same input: at most
     "peaks": 2.0,  # peak finding at 495, batched, per image: ms, at most
 }
 
