@@ -8,8 +8,10 @@ logging) and speaks one JSON object per line: commands on stdin, answers on stdo
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -51,6 +53,8 @@ def main() -> int:
     ap.add_argument("--intrinsics", required=True)
     ap.add_argument("--out_ns", default="", help="the node's output topics' prefix; empty: record nothing")
     args = ap.parse_args()
+    # a failed wait in the tests dumps this process's threads too (the publishing side of a silent link)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     # a name of its own: a second node registering the same name makes the master shut the first one down
     client = connect(ros_flavour() or "rospy", f"ros_test_peer_{os.getpid()}", ["ros_peer"])
     frames = load_folder(args.dir)

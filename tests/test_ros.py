@@ -88,8 +88,45 @@ def test_frame_slot_latest_wins_and_counts_drops():
 
 
 # --- processes ------------------------------------------------------------------------------
+def socket_queues(pid: int) -> list[str]:
+    """The TCP sockets of process ``pid`` with their kernel queues, from /proc: ``local -> remote state tx N rx N``.
+
+    For a silent link: bytes waiting in a receiver's rx queue were sent but never read (the reader is stuck);
+    bytes in a sender's tx queue were never taken by the other end; both empty: nothing was sent.
+    """
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue  # closed meanwhile
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    states = {"01": "ESTABLISHED", "02": "SYN_SENT", "06": "TIME_WAIT", "08": "CLOSE_WAIT", "0A": "LISTEN"}
+    out = []
+    for table in ("tcp", "tcp6"):
+        try:
+            rows = Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            f = row.split()
+            if f[9] not in inodes:
+                continue
+
+            def addr(a: str) -> str:
+                host, port = a.rsplit(":", 1)
+                ip = ".".join(str(int(host[i:i + 2], 16)) for i in (6, 4, 2, 0)) if len(host) == 8 else host
+                return f"{ip}:{int(port, 16)}"
+            tx, rx = (int(v, 16) for v in f[4].split(":"))
+            out.append(f"{addr(f[1])} -> {addr(f[2])} {states.get(f[3], f[3])} tx {tx} rx {rx}")
+    return sorted(out)
+
+
 class Proc:
     """A subprocess whose stdout and stderr lines are collected by threads, to wait on."""
+
+    live: list[Proc] = []  # started and not yet reaped: a failed wait shows the state of all of them
 
     def __init__(self, cmd: list[str], env: dict, stdin: bool = False, cwd: Path = ROOT):
         self.env = env
@@ -102,6 +139,11 @@ class Proc:
                         for k, s in (("out", self.p.stdout), ("err", self.p.stderr))]
         for t in self.threads:
             t.start()
+        Proc.live.append(self)
+
+    @property
+    def name(self) -> str:
+        return "node" if "realtime.py" in self.p.args else "peer" if "tests.ros_peer" in self.p.args else "process"
 
     def _read(self, key: str, stream) -> None:
         for line in stream:
@@ -125,14 +167,29 @@ class Proc:
             err = self.lines["err"]
             head = "\n".join(err[:10]) + ("\n..." if len(err) > 40 else "")
             tail = "\n".join(err[max(10, len(err) - 30):])
-            assert hit is not None, (f"no line {pattern!r} (x{count}) on std{key} within {timeout} s (ok {ok}); "
-                                     f"exit {self.p.poll()}; stderr:\n{head}\n{tail}" + self.stacks()
-                                     + ros_log_tail(self.env))
+            # raised, not asserted: pytest shortens an assert statement's message, and these lines are the point
+            raise AssertionError(f"no line {pattern!r} (x{count}) on std{key} within {timeout} s (ok {ok}); "
+                                 f"exit {self.p.poll()}; stderr:\n{head}\n{tail}" + self.diagnostics()
+                                 + ros_log_tail(self.env))
         return hit
 
+    def diagnostics(self) -> str:
+        """Of every live node and peer (this one first): its threads' stacks and its TCP sockets' queues."""
+        procs = [self] + [p for p in Proc.live if p is not self and p.p.poll() is None]
+        return "".join(p.stacks() + p.sockets() for p in procs)
+
+    def sockets(self) -> str:
+        if self.p.poll() is not None:
+            return ""
+        try:
+            rows = socket_queues(self.p.pid)
+        except OSError as e:
+            rows = [f"(unreadable: {e})"]
+        return f"\n--- {self.name} sockets (pid {self.p.pid}):\n" + "\n".join(rows)
+
     def stacks(self) -> str:
-        """realtime.py's thread stacks (it dumps them on SIGUSR1), for a failure's message."""
-        if self.p.poll() is not None or "realtime.py" not in self.p.args:
+        """The thread stacks of realtime.py or the peer (both dump them on SIGUSR1), for a failure's message."""
+        if self.p.poll() is not None or self.name == "process":
             return ""
         n = len(self.lines["err"])
         self.p.send_signal(signal.SIGUSR1)
@@ -141,7 +198,7 @@ class Proc:
             for _ in range(40):  # then its frames, as fast as the reader threads take them
                 if not self.cond.wait(0.5):
                     break
-            return "\n--- node threads:\n" + "\n".join(self.lines["err"][n:])
+            return f"\n--- {self.name} threads:\n" + "\n".join(self.lines["err"][n:])
 
     def cpu_s(self) -> float:
         f = Path(f"/proc/{self.p.pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -151,12 +208,18 @@ class Proc:
         rc = self.p.wait(timeout)
         for t in self.threads:
             t.join(timeout)
+        self._forget()
         return rc
 
     def kill(self) -> None:
         if self.p.poll() is None:
             os.killpg(self.p.pid, signal.SIGKILL)  # our own session: the process and nothing else
             self.p.wait(30)
+        self._forget()
+
+    def _forget(self) -> None:
+        if self in Proc.live:
+            Proc.live.remove(self)
 
 
 class Peer(Proc):
@@ -358,8 +421,9 @@ def _kill_processes_mentioning(text: str) -> None:
 # Known intermittent failure, not yet understood: on a loaded machine (3 of about 12 full-suite runs so far) the
 # node's subscriptions connect (both ends' rospy logs show each link added once) yet no message reaches its
 # callbacks, not even camera_info sent again after the links are up, for 90 s. Not a port clash (the fixture now
-# refuses another run's master) and not the latch. A failure now prints the node's thread stacks (SIGUSR1) and
-# the rospy logs; until the cause is found it runs on request only, so that it cannot turn CI red at random.
+# refuses another run's master) and not the latch. A failure now prints the node's and the peer's thread stacks
+# (SIGUSR1), both sides' TCP queues and the rospy logs; until the cause is found it runs on request only, so that
+# it cannot turn CI red at random. (On an AVX2 EPYC it passed in all 12 loaded runs tried.)
 @pytest.mark.skipif(os.environ.get("TOWEL_ROS_FLAKY") != "1",
                     reason="intermittent: subscriptions connect but deliver nothing under load (see comment); "
                            "run with TOWEL_ROS_FLAKY=1")
@@ -488,6 +552,56 @@ def test_a_failed_wait_on_the_node_shows_its_threads(ros_env, ckpt):
         node.kill()
     msg = str(e.value)
     assert "--- node threads:" in msg and "Current thread" in msg and "realtime.py" in msg.split("--- node threads:")[1]
+
+
+def test_socket_queues_show_bytes_sent_but_never_read():
+    """The silent-link diagnostic: unread bytes sit in the receiver's rx queue, seen from /proc."""
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        client = socket.create_connection(server.getsockname())
+        conn, _ = server.accept()
+        try:
+            client.sendall(b"x" * 1000)
+            end = time.monotonic() + 10
+            port = client.getsockname()[1]
+            rx = None
+            while rx != 1000 and time.monotonic() < end:  # polls a condition: the bytes reach conn's queue
+                rows = [r for r in socket_queues(os.getpid()) if r.startswith(f"127.0.0.1:{server.getsockname()[1]} "
+                                                                             f"-> 127.0.0.1:{port} ")]
+                rx = int(rows[0].rsplit(" rx ", 1)[1]) if rows else None
+            assert rx == 1000, socket_queues(os.getpid())
+            assert rows[0].split()[3] == "ESTABLISHED"
+            assert any(r.endswith(" LISTEN tx 0 rx 0") for r in socket_queues(os.getpid()))
+            conn.recv(1000)
+            assert not any(r.endswith(" rx 1000") for r in socket_queues(os.getpid()))
+        finally:
+            conn.close()
+            client.close()
+
+
+@needs_ros
+def test_a_failed_wait_shows_every_live_process_threads_and_sockets(ros_env, ckpt, frames_dir):
+    """A failed wait on the peer shows the node's and the peer's stacks and both sides' TCP queues."""
+    ns = "cam_g"
+    node = Proc(node_cmd(ckpt, ns), ros_env)
+    peer = None
+    try:
+        peer = Peer(ros_env, frames_dir, topics(ns))
+        assert peer.ask(cmd="wait_links", timeout=TIMEOUT)["ok"]
+        with pytest.raises(AssertionError) as e:
+            peer.wait_line(r"^a line the peer never prints", timeout=1.0)
+        assert peer.p.poll() is None and node.p.poll() is None  # the dumps stopped neither
+    finally:
+        if peer is not None:
+            peer.close()
+        node.kill()
+    msg = str(e.value)
+    parts = re.split(r"\n--- (node|peer) (threads|sockets)[^\n]*:\n", msg)
+    got = {(parts[i], parts[i + 1]): parts[i + 2] for i in range(1, len(parts) - 2, 3)}
+    assert set(got) == {("node", "threads"), ("node", "sockets"), ("peer", "threads"), ("peer", "sockets")}, parts
+    assert "ros_peer.py" in got["peer", "threads"] and "realtime.py" in got["node", "threads"]
+    # the camera links, seen from both ends: established TCP sockets
+    for who in ("node", "peer"):
+        assert re.search(r"ESTABLISHED tx \d+ rx \d+", got[who, "sockets"]), got[who, "sockets"]
 
 
 @needs_ros
