@@ -88,6 +88,13 @@ def test_frame_slot_latest_wins_and_counts_drops():
 
 
 # --- processes ------------------------------------------------------------------------------
+def _proc_net_addr(a: str) -> str:
+    """``0100007F:1F90`` (an IPv4 address of /proc/net/tcp, little-endian hex) -> ``127.0.0.1:8080``; IPv6 as is."""
+    host, port = a.rsplit(":", 1)
+    ip = ".".join(str(int(host[i:i + 2], 16)) for i in (6, 4, 2, 0)) if len(host) == 8 else host
+    return f"{ip}:{int(port, 16)}"
+
+
 def socket_queues(pid: int) -> list[str]:
     """The TCP sockets of process ``pid`` with their kernel queues, from /proc: ``local -> remote state tx N rx N``.
 
@@ -113,13 +120,8 @@ def socket_queues(pid: int) -> list[str]:
             f = row.split()
             if f[9] not in inodes:
                 continue
-
-            def addr(a: str) -> str:
-                host, port = a.rsplit(":", 1)
-                ip = ".".join(str(int(host[i:i + 2], 16)) for i in (6, 4, 2, 0)) if len(host) == 8 else host
-                return f"{ip}:{int(port, 16)}"
             tx, rx = (int(v, 16) for v in f[4].split(":"))
-            out.append(f"{addr(f[1])} -> {addr(f[2])} {states.get(f[3], f[3])} tx {tx} rx {rx}")
+            out.append(f"{_proc_net_addr(f[1])} -> {_proc_net_addr(f[2])} {states.get(f[3], f[3])} tx {tx} rx {rx}")
     return sorted(out)
 
 

@@ -84,11 +84,16 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return "bf16" if cpu_has_fast_bf16() else "fp32"
 
 
+def bf16_is_emulated(precision: str, device: torch.device) -> bool:
+    """A resolved bf16 on a CPU without native bf16 (AVX2 only), where oneDNN emulates it: an inference at 495
+    took 7.2 s against 0.91 s in fp32 on an AVX2 EPYC."""
+    return precision == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16()
+
+
 def emulated_bf16_warning(precision: str, device: torch.device) -> str | None:
-    """The warning for a resolved bf16 on a CPU without native bf16 (AVX2 only), where oneDNN emulates it: an
-    inference at 495 took 7.2 s against 0.91 s in fp32 on an AVX2 EPYC. Training and evaluation keep what was
+    """The warning of training and evaluation for an emulated bf16 (``bf16_is_emulated``): they keep what was
     asked (a bf16 result can be reproduced); the live detector falls back to fp32 instead."""
-    if precision == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16():
+    if bf16_is_emulated(precision, device):
         return ("warning: --precision bf16 on a CPU without native bf16 (AVX512-BF16/AMX) is emulated, several "
                 "times slower than fp32 (--precision auto picks fp32 here)")
     return None

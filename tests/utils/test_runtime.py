@@ -1,4 +1,5 @@
-"""utils/runtime.py: bf16 on a CPU without native bf16 (an AVX2-only CPU) is said to be emulated, where it is asked."""
+"""utils/runtime.py: bf16 on a CPU without native bf16 (an AVX2-only CPU) is said to be emulated where it is asked,
+and the live detector runs fp32 instead."""
 
 from __future__ import annotations
 
@@ -30,3 +31,15 @@ def test_evaluation_in_emulated_bf16_warns_and_still_runs(monkeypatch, tiny_ckpt
     assert rc == 0
     assert "warning: --precision bf16 on a CPU without native bf16" in out.err
     assert " * Recall(%): " in out.out
+
+
+def test_the_live_detector_falls_back_to_fp32_where_bf16_is_emulated(monkeypatch, capsys) -> None:
+    from utils.live.inference import choose_precision
+
+    monkeypatch.setattr(runtime, "cpu_has_fast_bf16", lambda: False)
+    assert choose_precision("bf16", CPU) == "fp32"
+    assert "no native bf16" in capsys.readouterr().err
+    assert choose_precision("auto", CPU) == "fp32" and choose_precision("fp32", CPU) == "fp32"
+    monkeypatch.setattr(runtime, "cpu_has_fast_bf16", lambda: True)
+    assert choose_precision("bf16", CPU) == "bf16" and choose_precision("auto", CPU) == "bf16"
+    assert capsys.readouterr().err == ""

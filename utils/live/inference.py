@@ -232,10 +232,10 @@ def load_checkpoint_model(ckpt: str | Path) -> tuple[torch.nn.Module, InputSpec]
 
 def choose_precision(precision: str, device: torch.device, warn: bool = True) -> str:
     """Resolve ``auto``; bf16 on a CPU without native bf16 falls back to fp32 (it would be slower)."""
-    from utils.runtime import cpu_has_fast_bf16, resolve_precision
+    from utils.runtime import bf16_is_emulated, resolve_precision
 
     p = resolve_precision(precision, device)
-    if p == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16():
+    if bf16_is_emulated(p, device):
         if warn:
             print("warning: this CPU has no native bf16 (AVX512-BF16/AMX); using fp32", file=sys.stderr)
         return "fp32"

@@ -274,9 +274,10 @@ def train_step_fn(size: int, batch: int, precision: str, device: torch.device,
 
 def bench_training(args, device: torch.device, rows: list[Row]) -> dict:
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    # bf16 on a CPU without native bf16 is emulated (an AVX2 EPYC: an inference 8x slower than fp32): left out
-    precs = (["fp32", "bf16"] if cpu_has_fast_bf16() else ["fp32"]) if device.type == "cpu" else ["fp32", "fp16",
-                                                                                                   "bf16"]
+    if device.type == "cuda":
+        precs = ["fp32", "fp16", "bf16"]
+    else:  # bf16 on a CPU without native bf16 is emulated (an AVX2 EPYC: an inference 8x slower than fp32): left out
+        precs = ["fp32", "bf16"] if cpu_has_fast_bf16() else ["fp32"]
     rates = {}
     for size in args.train_sizes:
         for batch in (1, 4):
