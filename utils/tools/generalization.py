@@ -80,23 +80,38 @@ class Row:
         return GenParams(num=num, seed=self.seed, engine=self.engine, profile=self.profile,
                          wide={k: v for k, v in self.wide}, val_fraction=1.0)
 
-    def matches(self, sample: dict) -> bool:
-        """Whether a sample's meta record has this row's factor value."""
+    def matches(self, sample: dict, params: dict | None = None) -> bool:
+        """Whether a sample's meta record has this row's factor value (``params``: its dataset's meta params)."""
         if self.factor == "profile":
             return sample.get("profile", "report") == self.value
-        f = sample.get("factors")
-        if f is None:
+        f = sample_factors(sample, params)
+        key = RANGE_KEYS.get(self.factor, self.factor)
+        if f is None or f.get(key) is None:  # not recorded: not known to have the value
             return False
         if self.factor in RANGE_KEYS:
             lo, hi = (float(v) for v in self.value.split("-"))
-            x = float(f[RANGE_KEYS[self.factor]])
-            return lo - 1e-6 <= x <= hi + 1e-6
+            return lo - 1e-6 <= float(f[key]) <= hi + 1e-6
         if self.factor == "clutter":
             return bool(f["clutter"]) == (self.value == "on")
-        return str(f[self.factor]) == self.value
+        return str(f[key]) == self.value
 
 
 RANGE_KEYS = {"height": "height", "tilt": "tilt_deg", "size": "size"}  # factor -> key in the meta's factors
+
+
+def sample_factors(sample: dict, params: dict | None = None) -> dict | None:
+    """The factors a sample was drawn with: the wide profile records them; a report-profile sample records only
+    its camera and towel, from which they follow (its sensor is the calibrated structured light, no clutter)."""
+    f = sample.get("factors")
+    if f is not None:
+        return f
+    cam, towel = sample.get("camera"), sample.get("towel")
+    if not cam or not towel or "rot" not in cam or "centre" not in cam:
+        return None
+    # the optical axis in the world is the rotation's third row; straight down is (0, 0, -1)
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, -float(cam["rot"][2][2])))))
+    return {"sensor": "structured_light", "engine": (params or {}).get("engine", "physics"),
+            "height": float(cam["centre"][2]), "tilt_deg": tilt, "size": float(towel["length"]), "clutter": False}
 
 
 def _bins(number: int, factor: str, param: str, bins: tuple[str, ...], title: str, unit: str) -> list[Row]:
@@ -272,8 +287,16 @@ def parse_loo(spec: str) -> tuple[str, Row]:
     return ckpt, row
 
 
-def _training_meta(ckpt: dict) -> dict | None:
-    """The meta.json of the dataset a checkpoint was trained on, when its folder is still there."""
+def _read_json(p: Path) -> dict | None:
+    try:
+        return json.loads(p.read_text()) if p.is_file() else None
+    except (OSError, ValueError):
+        return None
+
+
+def _training_metas(ckpt: dict) -> list[tuple[str, dict | None]] | None:
+    """(folder, meta.json or None) of each dataset a checkpoint was trained on, when its folder is still there:
+    the folder itself, or each source of a ``data.synthetic.mix`` that gave training samples (mix.json)."""
     from utils.config import ConfigError, stored_flags
 
     stored = ckpt.get("config")
@@ -283,29 +306,40 @@ def _training_meta(ckpt: dict) -> dict | None:
         return None
     if not data_dir:
         return None
-    p = Path(data_dir) / "meta.json"
-    try:
-        return json.loads(p.read_text()) if p.is_file() else None
-    except (OSError, ValueError):
+    d = Path(data_dir)
+    meta = _read_json(d / "meta.json")
+    if meta is not None:
+        return [(str(d), meta)]
+    mixed = _read_json(d / "mix.json")
+    if mixed is None:
         return None
+    return [(src["path"], _read_json(Path(src["path"]) / "meta.json"))
+            for src in mixed.get("sources", {}).values() if src.get("train")]
 
 
 def checkpoint_warnings(path: str, ckpt: dict, held_out: Row | None = None) -> list[str]:
-    """Checks on the checkpoint's training data where its meta.json can be found: a benchmark seed, and
-    (for a leave-one-out checkpoint) training samples with the held-out value."""
-    meta = _training_meta(ckpt)
-    if meta is None:
+    """Checks on the checkpoint's training data where its meta.json files can be found: a benchmark seed, and
+    (for a leave-one-out checkpoint) training samples with the held-out value, in each source of a mix."""
+    metas = _training_metas(ckpt)
+    if metas is None:
         return []
     out = []
-    seed = meta.get("seed")
-    if isinstance(seed, int) and is_benchmark_seed(seed):
-        out.append(f"{path}: trained on data with seed {seed}, a benchmark seed (training seeds are < "
-                   f"{TRAIN_SEED_LIMIT}): its rows are not unseen")
-    if held_out is not None:
-        train = set((meta.get("split") or {}).get("train", []))
-        n = sum(1 for s in meta.get("samples", []) if s.get("index") in train and held_out.matches(s))
-        if n:
-            out.append(f"{path}: {n} of its training samples have {held_out.key}: not a leave-one-out model")
+    for folder, meta in metas:
+        where = f"{path}: training source {folder}" if len(metas) > 1 else path
+        if meta is None:
+            if held_out is not None:
+                out.append(f"{where} has no meta.json: whether it holds {held_out.key} samples is unknown")
+            continue
+        seed = meta.get("seed")
+        if isinstance(seed, int) and is_benchmark_seed(seed):
+            out.append(f"{where}: trained on data with seed {seed}, a benchmark seed (training seeds are < "
+                       f"{TRAIN_SEED_LIMIT}): its rows are not unseen")
+        if held_out is not None:
+            train = set((meta.get("split") or {}).get("train", []))
+            params = meta.get("params") or {}
+            n = sum(1 for s in meta.get("samples", []) if s.get("index") in train and held_out.matches(s, params))
+            if n:
+                out.append(f"{where}: {n} of its training samples have {held_out.key}: not a leave-one-out model")
     return out
 
 

@@ -272,6 +272,57 @@ def test_training_data_checks(tmp_path):
     assert gb.checkpoint_warnings("m.pth", {"config": {"data_dir": str(tmp_path / "gone")}}) == []
 
 
+def test_factors_of_a_report_profile_sample():
+    # optical axis 15 deg from straight down: the rotation's third row is (-sin 15, 0, -cos 15)
+    cam = {"centre": [0.1, 0.0, 1.62], "rot": [[0.965926, 0, -0.258819], [0, -1, 0], [-0.258819, 0, -0.965926]]}
+    f = gb.sample_factors({"camera": cam, "towel": {"length": 0.48}}, {"engine": "procedural"})
+    assert f["tilt_deg"] == pytest.approx(15.0, abs=1e-3)
+    assert f == {**f, "sensor": "structured_light", "engine": "procedural", "height": 1.62, "size": 0.48,
+                 "clutter": False}
+    assert gb.sample_factors({"factors": {"sensor": "x"}}) == {"sensor": "x"}  # recorded ones win
+    assert gb.sample_factors({"camera": {"cx": 1}, "towel": {}}) is None
+
+
+def test_training_data_checks_follow_a_mix_to_its_sources(tmp_path):
+    """Models are trained on data.synthetic.mix folders (mix.json, no meta.json): each source is checked."""
+    from data.synthetic.mix import mix
+
+    def source(name, samples, params=None, meta=True):
+        d = tmp_path / name
+        for split in ("train_dataset", "val_dataset"):
+            (d / split).mkdir(parents=True)
+        (d / "train_dataset" / "image0.csv").write_text("red,1,1\n")
+        if meta:
+            (d / "meta.json").write_text(json.dumps({"seed": 7, "params": params or {}, "samples": samples,
+                                                     "split": {"train": [0], "val": [1]}}))
+        return d
+
+    tof = {"factors": {"sensor": "time_of_flight", "height": 1.0}}
+    wide = source("wide", [{"index": 0, "factors": {"sensor": "active_stereo", "height": 1.0}}, {"index": 1, **tof}])
+    # a report-profile sample records its camera and towel, not factors: 1.57 m high, 4.7 deg of tilt
+    cam = {"centre": [0.0, 0.0, 1.5746], "rot": [[1, 0, 0], [0, -1, 0], [-0.0796, -0.0168, -0.9967]]}
+    report = source("report", [{"index": 0, "camera": cam, "towel": {"length": 0.5}}], {"engine": "physics"})
+    data = tmp_path / "mix"
+    mix(data, [wide, report], [wide])
+    ck = {"config": {"data_dir": str(data)}}
+    row = gb.ROW_BY_KEY
+    assert gb.checkpoint_warnings("m.pth", ck, row["sensor=time_of_flight"]) == []  # its ToF sample is in val
+    for key, src in (("sensor=active_stereo", wide), ("sensor=structured_light", report), ("height=1.4-2.0", report),
+                     ("engine=physics", report), ("tilt=0-10", report)):
+        warns = gb.checkpoint_warnings("m.pth", ck, row[key])
+        assert len(warns) == 1 and f"source {src}: 1 of its training samples have {key}" in warns[0], (key, warns)
+    warns = gb.checkpoint_warnings("m.pth", ck, row["height=0.6-1.0"])  # the wide training sample, 1.0 m
+    assert len(warns) == 1 and f"source {wide}: 1 of" in warns[0]
+    for key in ("tilt=10-25", "clutter=on", "engine=procedural", "size=0.9-1.4"):
+        assert gb.checkpoint_warnings("m.pth", ck, row[key]) == [], key
+    bare = source("bare", [], meta=False)
+    mix(tmp_path / "mix2", [wide, bare], [wide])
+    ck2 = {"config": {"data_dir": str(tmp_path / "mix2")}}
+    warns = gb.checkpoint_warnings("m.pth", ck2, row["sensor=time_of_flight"])
+    assert warns == [f"m.pth: training source {bare} has no meta.json: whether it holds sensor=time_of_flight samples "
+                     "is unknown"]
+
+
 def test_the_generator_code_hash_reads_files_that_exist():
     """A renamed generator module must not drop out of the hash silently (it would then miss code changes)."""
     missing = [n for n in gb.GENERATOR_SOURCES if not (ROOT / "data" / n).is_file()]
