@@ -258,6 +258,15 @@ class StopSignal:
             signal.signal(s, h)
 
 
+ROS_STATE: list = []  # the running ROS source, for `kill -USR2` (at most one)
+
+
+def print_ros_state(*_: object) -> None:
+    """The SIGUSR2 handler: the ROS source's state() lines on stderr, ending with "ros state end"."""
+    lines = ROS_STATE[0].state() if ROS_STATE else ["no ROS source"]
+    print("\n".join(f"ros state: {ln}" for ln in lines) + "\nros state end", file=sys.stderr, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     with StopSignal() as stop:
         return _run(args, stop)
@@ -294,6 +303,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
                       every=args.every, depth_scale=args.depth_scale, **ros_kw)
     publisher = None
     if args.source == "ros":
+        ROS_STATE[:] = [src]
         try:
             client = src.start()
         except InterruptedError:  # a signal while waiting for the ROS master
@@ -374,6 +384,8 @@ if __name__ == "__main__":
     # `kill -USR1 PID` prints every thread's stack to stderr: how to see where a live node that receives nothing
     # is waiting, without stopping it
     faulthandler.register(signal.SIGUSR1, all_threads=True)
+    # `kill -USR2 PID`: per topic, what rospy received and what reached the node's callbacks
+    signal.signal(signal.SIGUSR2, print_ros_state)
     code = main()
     # Everything is written and closed by now. Leave without the interpreter's teardown, which takes up to a
     # second with torch loaded: roslaunch and systemd wait for this exit after their SIGINT / SIGTERM.

@@ -56,7 +56,14 @@ def main() -> int:
     # a failed wait in the tests dumps this process's threads too (the publishing side of a silent link)
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     # a name of its own: a second node registering the same name makes the master shut the first one down
+    # and its client library's state per topic on SIGUSR2, as realtime.py prints it (registered first: the
+    # default action of SIGUSR2 would end the process)
+    held: list = []
+    signal.signal(signal.SIGUSR2, lambda *_: print("\n".join(f"ros state: {ln}" for ln in
+                                                             (held[0].state() if held else ["no ROS client yet"]))
+                                                   + "\nros state end", file=sys.stderr, flush=True))
     client = connect(ros_flavour() or "rospy", f"ros_test_peer_{os.getpid()}", ["ros_peer"])
+    held.append(client)
     frames = load_folder(args.dir)
     intrinsics = [float(v) for v in args.intrinsics.split(",")]
     cam = CameraPublisher(client, args.depth_topic, args.rgb_topic, args.info_topic, intrinsics)

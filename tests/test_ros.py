@@ -176,9 +176,26 @@ class Proc:
         return hit
 
     def diagnostics(self) -> str:
-        """Of every live node and peer (this one first): its threads' stacks and its TCP sockets' queues."""
+        """Of every live node and peer (this one first): its threads' stacks, its ROS client's state per topic
+        and its TCP sockets' queues."""
         procs = [self] + [p for p in Proc.live if p is not self and p.p.poll() is None]
-        return "".join(p.stacks() + p.sockets() for p in procs)
+        return "".join(p.stacks() + p.ros_state_text() + p.sockets() for p in procs)
+
+    def ros_state_text(self) -> str:
+        lines = self.ros_state()
+        return f"\n--- {self.name} ros state:\n" + "\n".join(lines) if lines else ""
+
+    def ros_state(self, timeout: float = 10.0) -> list[str]:
+        """The ``ros state:`` lines realtime.py and the peer print on SIGUSR2 (callback counts, and per topic
+        rospy's connections with the messages and bytes each moved); [] for other processes."""
+        if self.p.poll() is not None or self.name == "process":
+            return []
+        n = len(self.lines["err"])
+        self.p.send_signal(signal.SIGUSR2)
+        with self.cond:
+            self.cond.wait_for(lambda: "ros state end" in self.lines["err"][n:], timeout)
+            got = [ln for ln in self.lines["err"][n:] if ln.startswith("ros state")]
+        return got if "ros state end" in got else [*got, f"(no 'ros state end' within {timeout} s)"]
 
     def sockets(self) -> str:
         if self.p.poll() is not None:
@@ -502,6 +519,17 @@ def test_stopped_camera_warns_waits_idle_and_sigterm_exits_within_a_second(ros_e
         for i in range(2):  # each frame processed before the next, and both before the camera stops
             peer.ask(cmd="publish", i=i)
             node.wait_line(r"^\{", key="out", count=i + 1)
+        # the state dumps of a silent link's diagnosis (SIGUSR2), on a link that works: both ends count the frames
+        depth = topics(ns)["depth"]
+        got, sent = "\n".join(node.ros_state()), "\n".join(peer.ros_state())
+        assert re.search(r"^ros state: callbacks camera_info [1-9]\d*, rgb 2, depth 2$", got, re.M), got
+        m = re.search(rf"^ros state: sub {depth}: closed False, 1 callbacks, 1 connections; http://\S+ socket open "
+                      r"done False msgs 2 bytes (\d+)$", got, re.M)
+        assert m and int(m.group(1)) > 2 * 480 * 640 * 2, got  # two uint16 frames and their headers
+        assert re.search(r"^ros state: rospy is_shutdown False$", got, re.M) and got.endswith("ros state end"), got
+        m = re.search(rf"^ros state: pub {depth}: closed False, 1 connections; \S+ socket open done False "
+                      r"msgs (\d+) bytes (\d+)(?: queued 0)?$", sent, re.M)
+        assert m and int(m.group(2)) > 2 * 480 * 640 * 2, sent
         peer.close()  # the camera stops
         first = node.wait_line(r"^warning: no new depth image on /cam_b/depth_registered/image_raw for \d+\.\d s")
         # after the timeout, not before (a loaded machine may wake the node late, so no upper bound)
@@ -583,7 +611,7 @@ def test_socket_queues_show_bytes_sent_but_never_read():
 
 @needs_ros
 def test_a_failed_wait_shows_every_live_process_threads_and_sockets(ros_env, ckpt, frames_dir):
-    """A failed wait on the peer shows the node's and the peer's stacks and both sides' TCP queues."""
+    """A failed wait on the peer shows the node's and the peer's stacks, ROS client states and TCP queues."""
     ns = "cam_g"
     node = Proc(node_cmd(ckpt, ns), ros_env)
     peer = None
@@ -598,10 +626,13 @@ def test_a_failed_wait_shows_every_live_process_threads_and_sockets(ros_env, ckp
             peer.close()
         node.kill()
     msg = str(e.value)
-    parts = re.split(r"\n--- (node|peer) (threads|sockets)[^\n]*:\n", msg)
+    parts = re.split(r"\n--- (node|peer) (threads|ros state|sockets)[^\n]*:\n", msg)
     got = {(parts[i], parts[i + 1]): parts[i + 2] for i in range(1, len(parts) - 2, 3)}
-    assert set(got) == {("node", "threads"), ("node", "sockets"), ("peer", "threads"), ("peer", "sockets")}, parts
+    assert set(got) == {(who, what) for who in ("node", "peer") for what in ("threads", "ros state", "sockets")}, parts
     assert "ros_peer.py" in got["peer", "threads"] and "realtime.py" in got["node", "threads"]
+    depth = topics(ns)["depth"]  # the camera link in each end's client library
+    assert f"ros state: sub {depth}: closed False, 1 callbacks, 1 connections; " in got["node", "ros state"], got
+    assert f"ros state: pub {depth}: closed False, 1 connections; " in got["peer", "ros state"], got
     # the camera links, seen from both ends: established TCP sockets
     for who in ("node", "peer"):
         assert re.search(r"ESTABLISHED tx \d+ rx \d+", got[who, "sockets"]), got[who, "sockets"]

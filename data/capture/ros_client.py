@@ -100,6 +100,8 @@ class RosClient:
 
         self.sensor_msgs, self.geometry_msgs = sensor_msgs, geometry_msgs
         self.std_msgs, self.visualization_msgs = std_msgs, visualization_msgs
+        self.subscriptions: list[tuple[str, Any]] = []  # (topic, handle), for state()
+        self.publishers: list[tuple[str, Any]] = []
 
     # the interface -------------------------------------------------------------------
     def subscribe(self, topic: str, msg_class: Any, callback: Callable[[Any], None], queue: int = 1) -> Any:
@@ -127,6 +129,11 @@ class RosClient:
         msg.data = data
 
     def shutdown(self) -> None:
+        raise NotImplementedError
+
+    def state(self) -> list[str]:
+        """One line per subscription and publication: what the client library holds for it (for a node that
+        receives nothing: whether bytes arrived, whether they reached a callback, whether it shut down)."""
         raise NotImplementedError
 
 
@@ -168,11 +175,30 @@ class Ros1Client(RosClient):
 
     def subscribe(self, topic, msg_class, callback, queue=1):
         # a large buffer: a 640x480 depth image is 600 KB, rospy's default buffer 64 KB
-        return self.rospy.Subscriber(topic, msg_class, callback, queue_size=queue, buff_size=1 << 24,
-                                     tcp_nodelay=True)
+        sub = self.rospy.Subscriber(topic, msg_class, callback, queue_size=queue, buff_size=1 << 24, tcp_nodelay=True)
+        self.subscriptions.append((topic, sub))
+        return sub
 
     def publisher(self, topic, msg_class, queue=1, latch=False):
-        return self.rospy.Publisher(topic, msg_class, queue_size=queue, latch=latch)
+        pub = self.rospy.Publisher(topic, msg_class, queue_size=queue, latch=latch)
+        self.publishers.append((topic, pub))
+        return pub
+
+    def state(self):
+        # rospy's internals (1.15): _SubscriberImpl / _PublisherImpl hold TCPROSTransport connections (a
+        # QueuedConnection around one for a publisher with a queue), which count what they moved
+        out = [f"rospy is_shutdown {self.rospy.is_shutdown()}"]
+        for kind, items in (("sub", self.subscriptions), ("pub", self.publishers)):
+            for topic, handle in items:
+                try:
+                    impl = handle.impl
+                    conns = list(impl.connections)
+                    cbs = f", {len(impl.callbacks)} callbacks" if kind == "sub" else ""
+                    out.append(f"{kind} {topic}: closed {impl.closed}{cbs}, {len(conns)} connections"
+                               + "".join(f"; {_connection_state(c)}" for c in conns))
+                except Exception as e:  # another rospy version: say so, never fail the caller's diagnostics
+                    out.append(f"{kind} {topic}: state unavailable ({type(e).__name__}: {e})")
+        return out
 
     def has_subscribers(self, pub):
         return pub.get_num_connections() > 0
@@ -192,6 +218,16 @@ class Ros1Client(RosClient):
         t = threading.Thread(target=self.rospy.signal_shutdown, args=("done",), daemon=True)
         t.start()
         t.join(SHUTDOWN_WAIT_S)
+
+
+def _connection_state(c: Any) -> str:
+    """A rospy connection: its peer, socket, whether done, messages and bytes moved, queued and latched ones."""
+    queued = getattr(c, "_queue", None)  # a QueuedConnection: messages published but not yet written
+    t = getattr(c, "_connection", c)
+    peer = getattr(t, "endpoint_id", None) or "?"  # a subscription's: the publisher's URI; a publication's: the caller
+    return (f"{peer} socket {'open' if getattr(t, 'socket', None) is not None else 'none'} done {t.done} "
+            f"msgs {t.stat_num_msg} bytes {t.stat_bytes}" + (f" queued {len(queued)}" if queued is not None else "")
+            + (" latch held" if getattr(t, "latch", None) is not None else ""))
 
 
 def _master_online(uri: str, timeout: float = 1.0) -> bool:
@@ -252,10 +288,22 @@ class Ros2Client(RosClient):
                           durability=DurabilityPolicy.TRANSIENT_LOCAL if latch else DurabilityPolicy.VOLATILE)
 
     def subscribe(self, topic, msg_class, callback, queue=1):
-        return self.node.create_subscription(msg_class, topic, callback, self._qos(queue, sensor=True))
+        sub = self.node.create_subscription(msg_class, topic, callback, self._qos(queue, sensor=True))
+        self.subscriptions.append((topic, sub))
+        return sub
 
     def publisher(self, topic, msg_class, queue=1, latch=False):
-        return self.node.create_publisher(msg_class, topic, self._qos(queue, sensor=False, latch=latch))
+        pub = self.node.create_publisher(msg_class, topic, self._qos(queue, sensor=False, latch=latch))
+        self.publishers.append((topic, pub))
+        return pub
+
+    def state(self):
+        out = []
+        for topic, _ in self.subscriptions:
+            n = self.node.count_publishers(topic) if hasattr(self.node, "count_publishers") else "?"
+            out.append(f"sub {topic}: {n} publishers")
+        out += [f"pub {topic}: {pub.get_subscription_count()} subscriptions" for topic, pub in self.publishers]
+        return out
 
     def has_subscribers(self, pub):
         return pub.get_subscription_count() > 0

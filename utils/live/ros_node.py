@@ -93,6 +93,7 @@ class RosSource(Source):
         self.should_stop = should_stop
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.slot = FrameSlot()
+        self.calls = {"camera_info": 0, "rgb": 0, "depth": 0}  # callback invocations, for state()
         self.rgb: collections.deque = collections.deque(maxlen=8)  # recent RGB messages, for pairing by stamp
         self.lock = threading.Lock()
         self.client: RosClient | None = None
@@ -102,13 +103,16 @@ class RosSource(Source):
 
     # callbacks (client library threads) ---------------------------------------------------
     def on_depth(self, msg: Any) -> None:
+        self.calls["depth"] += 1
         self.slot.put(msg)
 
     def on_rgb(self, msg: Any) -> None:
+        self.calls["rgb"] += 1
         with self.lock:
             self.rgb.append(msg)
 
     def on_info(self, msg: Any) -> None:
+        self.calls["camera_info"] += 1
         k = np.asarray(msg.k if hasattr(msg, "k") else msg.K, dtype=float).ravel()
         if k.size != 9 or not (k[0] > 0 and k[4] > 0):
             return
@@ -181,6 +185,11 @@ class RosSource(Source):
                 rgb = np.repeat(rgb[:, :, None], 3, axis=2) if rgb.ndim == 2 else rgb
             yield Frame(i, t, depth, rgb, f"ros#{i}", header=dmsg.header)
             i += 1
+
+    def state(self) -> list[str]:
+        """What the node has received, callback by callback, and what its client library holds per topic."""
+        head = "callbacks " + ", ".join(f"{k} {v}" for k, v in self.calls.items())
+        return [head] + (self.client.state() if self.client is not None else ["no ROS client yet"])
 
     def summary(self) -> str:
         pending = 1 if self.slot.item is not None else 0  # arrived during the last frame, never processed
