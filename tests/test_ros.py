@@ -845,8 +845,8 @@ def test_rclpy_path_subscribes_decodes_and_publishes(monkeypatch):
     assert isinstance(img.data, array.array) and len(img.data) == 4 * 6 * 3 and img.step == 18
     assert rec["pubs"]["towel_corners/json"].sent[0].data.startswith('{"frame": 0')
     assert src.state() == ["callbacks camera_info 1, rgb 0, depth 1",
-                           "sub /cam/depth_registered/camera_info: 1 publishers", "sub /cam/rgb/image_raw: 2 publishers",
-                           "sub /cam/depth_registered/image_raw: 2 publishers",
+                           "sub /cam/depth_registered/camera_info: 1 publishers",
+                           "sub /cam/rgb/image_raw: 2 publishers", "sub /cam/depth_registered/image_raw: 2 publishers",
                            *[f"pub towel_corners/{k}: 1 subscriptions" for k in ("poses", "json", "markers", "image")]]
     src.close()
     assert rec["shutdown"] and rec.get("destroyed")
