@@ -262,14 +262,39 @@ ROS_STATE: list = []  # the running ROS source, for `kill -USR2` (at most one)
 
 
 def print_ros_state(*_: object) -> None:
-    """The SIGUSR2 handler: the ROS source's state() lines on stderr, ending with "ros state end"."""
-    lines = ROS_STATE[0].state() if ROS_STATE else ["no ROS source"]
-    print("\n".join(f"ros state: {ln}" for ln in lines) + "\nros state end", file=sys.stderr, flush=True)
+    """The SIGUSR2 handler: the ROS source's state() lines on stderr, ending with "ros state end".
+
+    It runs in the main thread wherever the signal found it, so it must not raise, and it writes with one
+    os.write: a print could re-enter a stderr write that the signal interrupted (RuntimeError: reentrant call).
+    """
+    try:
+        lines = ROS_STATE[0].state() if ROS_STATE else ["no ROS source"]
+    except Exception as e:  # a client torn down meanwhile: say so, and let the node go on
+        lines = [f"failed ({type(e).__name__}: {e})"]
+    # a newline first: the block starts on a line of its own, whatever another thread had half-written
+    data = ("\n" + "".join(f"ros state: {ln}\n" for ln in lines) + "ros state end\n").encode(errors="replace")
+    try:
+        while data:
+            data = data[os.write(2, data):]
+    except OSError:
+        pass
+
+
+def install_diagnostic_signals() -> None:
+    """``kill -USR1 PID``: every thread's stack on stderr; ``kill -USR2 PID``: the ROS state, per topic (what
+    rospy received, and what reached the node's callbacks). Both leave the node running. Called by main(), so
+    that roslaunch's entry (utils/ros_launch/towel_corners_node, which imports this module) has them too."""
+    if threading.current_thread() is threading.main_thread():
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+        signal.signal(signal.SIGUSR2, print_ros_state)
 
 
 def run(args: argparse.Namespace) -> int:
-    with StopSignal() as stop:
-        return _run(args, stop)
+    try:
+        with StopSignal() as stop:
+            return _run(args, stop)
+    finally:
+        ROS_STATE.clear()  # its client is shut down
 
 
 def _run(args: argparse.Namespace, stop: StopSignal) -> int:
@@ -369,6 +394,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
 def main(argv: list[str] | None = None) -> int:
     from data.capture.ros_client import strip_ros_args
 
+    install_diagnostic_signals()
     full = sys.argv if argv is None else ["realtime.py", *argv]
     # roslaunch and ros2 launch append remappings and --ros-args: those are for the ROS client, not for argparse
     args = build_parser().parse_args(strip_ros_args(full[1:]))
@@ -381,11 +407,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # `kill -USR1 PID` prints every thread's stack to stderr: how to see where a live node that receives nothing
-    # is waiting, without stopping it
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
-    # `kill -USR2 PID`: per topic, what rospy received and what reached the node's callbacks
-    signal.signal(signal.SIGUSR2, print_ros_state)
     code = main()
     # Everything is written and closed by now. Leave without the interpreter's teardown, which takes up to a
     # second with torch loaded: roslaunch and systemd wait for this exit after their SIGINT / SIGTERM.

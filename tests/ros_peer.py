@@ -44,6 +44,14 @@ def wait_until(cond, timeout: float) -> bool:
     return True
 
 
+def print_state(client) -> None:
+    try:
+        lines = client.state() if client is not None else ["no ROS client yet"]
+    except Exception as e:
+        lines = [f"failed ({type(e).__name__}: {e})"]
+    os.write(2, ("\n" + "".join(f"ros state: {ln}\n" for ln in lines) + "ros state end\n").encode())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dir", required=True)
@@ -55,13 +63,11 @@ def main() -> int:
     args = ap.parse_args()
     # a failed wait in the tests dumps this process's threads too (the publishing side of a silent link)
     faulthandler.register(signal.SIGUSR1, all_threads=True)
-    # a name of its own: a second node registering the same name makes the master shut the first one down
-    # and its client library's state per topic on SIGUSR2, as realtime.py prints it (registered first: the
-    # default action of SIGUSR2 would end the process)
+    # and its client library's state per topic on SIGUSR2, as realtime.py prints it (registered before connecting:
+    # the default action of SIGUSR2 would end the process)
     held: list = []
-    signal.signal(signal.SIGUSR2, lambda *_: print("\n".join(f"ros state: {ln}" for ln in
-                                                             (held[0].state() if held else ["no ROS client yet"]))
-                                                   + "\nros state end", file=sys.stderr, flush=True))
+    signal.signal(signal.SIGUSR2, lambda *_: print_state(held[0] if held else None))
+    # a name of its own: a second node registering the same name makes the master shut the first one down
     client = connect(ros_flavour() or "rospy", f"ros_test_peer_{os.getpid()}", ["ros_peer"])
     held.append(client)
     frames = load_folder(args.dir)

@@ -585,6 +585,23 @@ def test_a_failed_wait_on_the_node_shows_its_threads(ros_env, ckpt):
     assert "--- node threads:" in msg and "Current thread" in msg and "realtime.py" in msg.split("--- node threads:")[1]
 
 
+def test_the_state_dump_never_raises_into_the_node(capfd, monkeypatch):
+    """SIGUSR2's handler runs in the main thread wherever it is: a failing state() is reported, not raised."""
+    import realtime
+
+    class Broken:
+        def state(self):
+            raise RuntimeError("node destroyed")
+
+    monkeypatch.setattr(realtime, "ROS_STATE", [Broken()])
+    realtime.print_ros_state()
+    monkeypatch.setattr(realtime, "ROS_STATE", [])
+    realtime.print_ros_state()
+    err = capfd.readouterr().err
+    assert err == ("\nros state: failed (RuntimeError: node destroyed)\nros state end\n"
+                   "\nros state: no ROS source\nros state end\n")
+
+
 def test_socket_queues_show_bytes_sent_but_never_read():
     """The silent-link diagnostic: unread bytes sit in the receiver's rx queue, seen from /proc."""
     with socket.create_server(("127.0.0.1", 0)) as server:
@@ -651,6 +668,14 @@ def test_launch_file_starts_the_node(ros_env, ckpt, frames_dir):
         launch.wait_line(r"camera_info from", key="err")
         peer.ask(cmd="publish", i=2)
         assert peer.ask(cmd="wait", kind="poses", n=1)["ok"]
+        # the diagnostic signals reach the node through roslaunch's entry too, and leave it running
+        pids = [p for p in _processes_mentioning("towel_corners_node") if p != launch.p.pid]
+        assert len(pids) == 1, pids
+        for sig, line in ((signal.SIGUSR1, r"Current thread"), (signal.SIGUSR2, r"^ros state end$")):
+            os.kill(pids[0], sig)
+            launch.wait_line(line, key="err")
+        peer.ask(cmd="publish", i=3)
+        assert peer.ask(cmd="wait", kind="poses", n=2)["ok"]
         launch.p.send_signal(signal.SIGINT)  # roslaunch passes it on to the node
         assert launch.finish(60) == 0
     finally:

@@ -299,10 +299,15 @@ class Ros2Client(RosClient):
 
     def state(self):
         out = []
-        for topic, _ in self.subscriptions:
-            n = self.node.count_publishers(topic) if hasattr(self.node, "count_publishers") else "?"
-            out.append(f"sub {topic}: {n} publishers")
-        out += [f"pub {topic}: {pub.get_subscription_count()} subscriptions" for topic, pub in self.publishers]
+        for kind, items in (("sub", self.subscriptions), ("pub", self.publishers)):
+            for topic, handle in items:
+                try:  # a destroyed node raises; diagnostics must not
+                    if kind == "sub":
+                        out.append(f"sub {topic}: {self.node.count_publishers(topic)} publishers")
+                    else:
+                        out.append(f"pub {topic}: {handle.get_subscription_count()} subscriptions")
+                except Exception as e:
+                    out.append(f"{kind} {topic}: state unavailable ({type(e).__name__}: {e})")
         return out
 
     def has_subscribers(self, pub):

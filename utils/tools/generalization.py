@@ -294,9 +294,21 @@ def _read_json(p: Path) -> dict | None:
         return None
 
 
-def _training_metas(ckpt: dict) -> list[tuple[str, dict | None]] | None:
-    """(folder, meta.json or None) of each dataset a checkpoint was trained on, when its folder is still there:
-    the folder itself, or each source of a ``data.synthetic.mix`` that gave training samples (mix.json)."""
+def _dataset_metas(d: Path, depth: int = 0) -> list[tuple[str, dict | None]]:
+    """(folder, meta.json or None) of a dataset, or of each source of a ``data.synthetic.mix`` that gave training
+    samples (mix.json; a mix of mixes is followed too)."""
+    meta = _read_json(d / "meta.json")
+    if meta is not None:
+        return [(str(d), meta)]
+    mixed = _read_json(d / "mix.json")
+    if mixed is None or depth > 8:
+        return [(str(d), None)]
+    return [m for src in mixed.get("sources", {}).values() if src.get("train")
+            for m in _dataset_metas(Path(src["path"]), depth + 1)]
+
+
+def _training_metas(ckpt: dict) -> tuple[str, list[tuple[str, dict | None]]] | None:
+    """The checkpoint's stored data_dir and :func:`_dataset_metas` of it, when that folder is still there."""
     from utils.config import ConfigError, stored_flags
 
     stored = ckpt.get("config")
@@ -304,31 +316,24 @@ def _training_metas(ckpt: dict) -> list[tuple[str, dict | None]] | None:
         data_dir = stored_flags(stored, "checkpoint").get("data_dir") if isinstance(stored, dict) else None
     except ConfigError:  # a foreign settings dict only loses this warning; loading it reports the key
         return None
-    if not data_dir:
+    if not data_dir or not Path(data_dir).is_dir():
         return None
-    d = Path(data_dir)
-    meta = _read_json(d / "meta.json")
-    if meta is not None:
-        return [(str(d), meta)]
-    mixed = _read_json(d / "mix.json")
-    if mixed is None:
-        return None
-    return [(src["path"], _read_json(Path(src["path"]) / "meta.json"))
-            for src in mixed.get("sources", {}).values() if src.get("train")]
+    return str(Path(data_dir)), _dataset_metas(Path(data_dir))
 
 
 def checkpoint_warnings(path: str, ckpt: dict, held_out: Row | None = None) -> list[str]:
     """Checks on the checkpoint's training data where its meta.json files can be found: a benchmark seed, and
     (for a leave-one-out checkpoint) training samples with the held-out value, in each source of a mix."""
-    metas = _training_metas(ckpt)
-    if metas is None:
+    found = _training_metas(ckpt)
+    if found is None:
         return []
+    data_dir, metas = found
     out = []
     for folder, meta in metas:
-        where = f"{path}: training source {folder}" if len(metas) > 1 else path
+        where = path if folder == data_dir else f"{path}: training source {folder}"
         if meta is None:
-            if held_out is not None:
-                out.append(f"{where} has no meta.json: whether it holds {held_out.key} samples is unknown")
+            what = f"its seed and whether it holds {held_out.key} samples" if held_out is not None else "its seed"
+            out.append(f"{where} has no meta.json: {what} unchecked")
             continue
         seed = meta.get("seed")
         if isinstance(seed, int) and is_benchmark_seed(seed):

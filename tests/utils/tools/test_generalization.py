@@ -319,8 +319,14 @@ def test_training_data_checks_follow_a_mix_to_its_sources(tmp_path):
     mix(tmp_path / "mix2", [wide, bare], [wide])
     ck2 = {"config": {"data_dir": str(tmp_path / "mix2")}}
     warns = gb.checkpoint_warnings("m.pth", ck2, row["sensor=time_of_flight"])
-    assert warns == [f"m.pth: training source {bare} has no meta.json: whether it holds sensor=time_of_flight samples "
-                     "is unknown"]
+    assert warns == [f"m.pth: training source {bare} has no meta.json: its seed and whether it holds "
+                     "sensor=time_of_flight samples unchecked"]
+    assert gb.checkpoint_warnings("m.pth", ck2) == [f"m.pth: training source {bare} has no meta.json: its seed "
+                                                    "unchecked"]
+    mix(tmp_path / "mix3", [data, wide], [wide])  # a mix of a mix: followed to the sources
+    warns = gb.checkpoint_warnings("m.pth", {"config": {"data_dir": str(tmp_path / "mix3")}}, row["height=1.4-2.0"])
+    assert warns == [f"m.pth: training source {report}: 1 of its training samples have height=1.4-2.0: not a "
+                     "leave-one-out model"]
 
 
 def test_the_generator_code_hash_reads_files_that_exist():
