@@ -282,8 +282,9 @@ def print_ros_state(*_: object) -> None:
 
 def install_diagnostic_signals() -> None:
     """``kill -USR1 PID``: every thread's stack on stderr; ``kill -USR2 PID``: the ROS state, per topic (what
-    rospy received, and what reached the node's callbacks). Both leave the node running. Called by main(), so
-    that roslaunch's entry (utils/ros_launch/towel_corners_node, which imports this module) has them too."""
+    rospy received, and what reached the node's callbacks). Both leave the node running. For a process of its own:
+    called by this script's ``__main__`` and by roslaunch's entry (utils/ros_launch/towel_corners_node, which
+    imports this module), not by main(), which tests and other programs call in their own process."""
     if threading.current_thread() is threading.main_thread():
         faulthandler.register(signal.SIGUSR1, all_threads=True)
         signal.signal(signal.SIGUSR2, print_ros_state)
@@ -394,7 +395,6 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
 def main(argv: list[str] | None = None) -> int:
     from data.capture.ros_client import strip_ros_args
 
-    install_diagnostic_signals()
     full = sys.argv if argv is None else ["realtime.py", *argv]
     # roslaunch and ros2 launch append remappings and --ros-args: those are for the ROS client, not for argparse
     args = build_parser().parse_args(strip_ros_args(full[1:]))
@@ -407,6 +407,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    install_diagnostic_signals()
     code = main()
     # Everything is written and closed by now. Leave without the interpreter's teardown, which takes up to a
     # second with torch loaded: roslaunch and systemd wait for this exit after their SIGINT / SIGTERM.
