@@ -442,7 +442,7 @@ def _kill_processes_mentioning(text: str) -> None:
 # callbacks, not even camera_info sent again after the links are up, for 90 s. Not a port clash (the fixture now
 # refuses another run's master) and not the latch. A failure now prints the node's and the peer's thread stacks
 # (SIGUSR1), both sides' TCP queues and the rospy logs; until the cause is found it runs on request only, so that
-# it cannot turn CI red at random. (On an AVX2 EPYC it passed in all 17 runs tried,
+# it cannot turn CI red at random. (On an AVX2 EPYC it passed in all 18 runs tried,
 # 12 of them beside other CPU load.)
 @pytest.mark.skipif(os.environ.get("TOWEL_ROS_FLAKY") != "1",
                     reason="intermittent: subscriptions connect but deliver nothing under load (see comment); "
