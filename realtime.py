@@ -262,22 +262,10 @@ ROS_STATE: list = []  # the running ROS source, for `kill -USR2` (at most one)
 
 
 def print_ros_state(*_: object) -> None:
-    """The SIGUSR2 handler: the ROS source's state() lines on stderr, ending with "ros state end".
+    """The SIGUSR2 handler: the ROS source's state() lines on stderr, ending with "ros state end"."""
+    from data.capture.ros_client import write_state
 
-    It runs in the main thread wherever the signal found it, so it must not raise, and it writes with one
-    os.write: a print could re-enter a stderr write that the signal interrupted (RuntimeError: reentrant call).
-    """
-    try:
-        lines = ROS_STATE[0].state() if ROS_STATE else ["no ROS source"]
-    except Exception as e:  # a client torn down meanwhile: say so, and let the node go on
-        lines = [f"failed ({type(e).__name__}: {e})"]
-    # a newline first: the block starts on a line of its own, whatever another thread had half-written
-    data = ("\n" + "".join(f"ros state: {ln}\n" for ln in lines) + "ros state end\n").encode(errors="replace")
-    try:
-        while data:
-            data = data[os.write(2, data):]
-    except OSError:
-        pass
+    write_state(lambda: ROS_STATE[0].state() if ROS_STATE else ["no ROS source"])
 
 
 def install_diagnostic_signals() -> None:

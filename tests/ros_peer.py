@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 
-from data.capture.ros_client import connect, ros_flavour, stamp_seconds
+from data.capture.ros_client import connect, ros_flavour, stamp_seconds, write_state
 from utils.live.ros_replay import CameraPublisher, load_folder
 
 
@@ -44,14 +44,6 @@ def wait_until(cond, timeout: float) -> bool:
     return True
 
 
-def print_state(client) -> None:
-    try:
-        lines = client.state() if client is not None else ["no ROS client yet"]
-    except Exception as e:
-        lines = [f"failed ({type(e).__name__}: {e})"]
-    os.write(2, ("\n" + "".join(f"ros state: {ln}\n" for ln in lines) + "ros state end\n").encode())
-
-
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dir", required=True)
@@ -66,7 +58,7 @@ def main() -> int:
     # and its client library's state per topic on SIGUSR2, as realtime.py prints it (registered before connecting:
     # the default action of SIGUSR2 would end the process)
     held: list = []
-    signal.signal(signal.SIGUSR2, lambda *_: print_state(held[0] if held else None))
+    signal.signal(signal.SIGUSR2, lambda *_: write_state(lambda: held[0].state() if held else ["no ROS client yet"]))
     # a name of its own: a second node registering the same name makes the master shut the first one down
     client = connect(ros_flavour() or "rospy", f"ros_test_peer_{os.getpid()}", ["ros_peer"])
     held.append(client)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import glob
 import importlib
 import importlib.util
+import os
 import socket
 import sys
 import threading
@@ -134,6 +135,19 @@ class RosClient:
     def state(self) -> list[str]:
         """One line per subscription and publication: what the client library holds for it (for a node that
         receives nothing: whether bytes arrived, whether they reached a callback, whether it shut down)."""
+        out = self._state_head()
+        for kind, items in (("sub", self.subscriptions), ("pub", self.publishers)):
+            for topic, handle in items:
+                try:
+                    out.append(f"{kind} {topic}: {self._topic_state(kind, topic, handle)}")
+                except Exception as e:  # another library version, a destroyed node: say so, never fail diagnostics
+                    out.append(f"{kind} {topic}: state unavailable ({type(e).__name__}: {e})")
+        return out
+
+    def _state_head(self) -> list[str]:
+        return []
+
+    def _topic_state(self, kind: str, topic: str, handle: Any) -> str:
         raise NotImplementedError
 
 
@@ -184,21 +198,17 @@ class Ros1Client(RosClient):
         self.publishers.append((topic, pub))
         return pub
 
-    def state(self):
+    def _state_head(self):
+        return [f"rospy is_shutdown {self.rospy.is_shutdown()}"]
+
+    def _topic_state(self, kind, topic, handle):
         # rospy's internals (1.15): _SubscriberImpl / _PublisherImpl hold TCPROSTransport connections (a
         # QueuedConnection around one for a publisher with a queue), which count what they moved
-        out = [f"rospy is_shutdown {self.rospy.is_shutdown()}"]
-        for kind, items in (("sub", self.subscriptions), ("pub", self.publishers)):
-            for topic, handle in items:
-                try:
-                    impl = handle.impl
-                    conns = list(impl.connections)
-                    cbs = f", {len(impl.callbacks)} callbacks" if kind == "sub" else ""
-                    out.append(f"{kind} {topic}: closed {impl.closed}{cbs}, {len(conns)} connections"
-                               + "".join(f"; {_connection_state(c)}" for c in conns))
-                except Exception as e:  # another rospy version: say so, never fail the caller's diagnostics
-                    out.append(f"{kind} {topic}: state unavailable ({type(e).__name__}: {e})")
-        return out
+        impl = handle.impl
+        conns = list(impl.connections)
+        cbs = f", {len(impl.callbacks)} callbacks" if kind == "sub" else ""
+        return (f"closed {impl.closed}{cbs}, {len(conns)} connections"
+                + "".join(f"; {_connection_state(c)}" for c in conns))
 
     def has_subscribers(self, pub):
         return pub.get_num_connections() > 0
@@ -228,6 +238,26 @@ def _connection_state(c: Any) -> str:
     return (f"{peer} socket {'open' if getattr(t, 'socket', None) is not None else 'none'} done {t.done} "
             f"msgs {t.stat_num_msg} bytes {t.stat_bytes}" + (f" queued {len(queued)}" if queued is not None else "")
             + (" latch held" if getattr(t, "latch", None) is not None else ""))
+
+
+def write_state(state: Callable[[], list[str]]) -> None:
+    """A SIGUSR2 handler's body: ``state()``'s lines on stderr as ``ros state: ...``, then ``ros state end``.
+
+    A signal handler runs in the main thread wherever the signal found it, so this never raises (a failing
+    ``state()`` is reported) and writes with os.write: a print could re-enter a stderr write that the signal
+    interrupted (RuntimeError: reentrant call).
+    """
+    try:
+        lines = state()
+    except Exception as e:  # a client torn down meanwhile: say so, and let the process go on
+        lines = [f"failed ({type(e).__name__}: {e})"]
+    # a newline first: the block starts on a line of its own, whatever another thread had half-written
+    data = ("\n" + "".join(f"ros state: {ln}\n" for ln in lines) + "ros state end\n").encode(errors="replace")
+    try:
+        while data:
+            data = data[os.write(2, data):]
+    except OSError:
+        pass
 
 
 def _master_online(uri: str, timeout: float = 1.0) -> bool:
@@ -297,18 +327,10 @@ class Ros2Client(RosClient):
         self.publishers.append((topic, pub))
         return pub
 
-    def state(self):
-        out = []
-        for kind, items in (("sub", self.subscriptions), ("pub", self.publishers)):
-            for topic, handle in items:
-                try:  # a destroyed node raises; diagnostics must not
-                    if kind == "sub":
-                        out.append(f"sub {topic}: {self.node.count_publishers(topic)} publishers")
-                    else:
-                        out.append(f"pub {topic}: {handle.get_subscription_count()} subscriptions")
-                except Exception as e:
-                    out.append(f"{kind} {topic}: state unavailable ({type(e).__name__}: {e})")
-        return out
+    def _topic_state(self, kind, topic, handle):
+        if kind == "sub":
+            return f"{self.node.count_publishers(topic)} publishers"
+        return f"{handle.get_subscription_count()} subscriptions"
 
     def has_subscribers(self, pub):
         return pub.get_subscription_count() > 0
