@@ -87,6 +87,9 @@ class TrainSettings:
     ckpt_dir: str = opt("checkpoints/", "where hg_ckpt_{epoch}.pth and best_ckpt/model.pth are written", path=True)
     log_dir: str = opt("logs/", "TensorBoard log folder", path=True)
     log_images: bool = opt(True, "write input/target/prediction images to TensorBoard each epoch")
+    time_limit: float = opt(0.0, "minutes: end the run after the last epoch that fits (each epoch's length "
+                                 "taken as the longest so far), so that it ends inside a session or a lease "
+                                 "(0 = none); resume with --ckpt", restore=False)
 
 
 @dataclass
@@ -339,6 +342,8 @@ def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
     for k in ("lr", "min_distance", "match_px", "f1_px"):
         if v[k] <= 0:
             raise bad(k, "must be greater than 0")
+    if v["time_limit"] < 0:
+        raise bad("time_limit", "must be 0 (none) or more minutes")
     if not 0 < v["lr_gamma"] <= 1:
         raise bad("lr_gamma", "must be in (0, 1]: the learning rate is multiplied by it at each step")
     if v["sigma"] <= 0:

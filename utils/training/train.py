@@ -47,6 +47,11 @@ def best_score(summary: dict) -> float:
     return (0.0 if math.isnan(r) else r) / 2 + (0.0 if math.isnan(p1) else p1) / 2
 
 
+def should_stop_for_time(elapsed_s: float, longest_epoch_s: float, limit_min: float) -> bool:
+    """True when one more epoch as long as the longest so far would end past ``limit_min`` (0: never)."""
+    return limit_min > 0 and elapsed_s + longest_epoch_s > limit_min * 60.0
+
+
 def train_log_lines(epoch: int, m: dict) -> str:
     """The original's training log (one epoch)."""
     p = ", ".join(f"{v:.3f}" for v in precisions(m))
@@ -330,6 +335,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     print(f"training on {len(train_ds)} samples, validating on {len(val_ds)}; device {device}, "
           f"precision {precision}, input {cfg.data.input_size}px, channels {cfg.data.channels}")
     done = 0
+    t_start, longest = time.time(), 0.0
     try:
         for epoch in range(start, cfg.train.num_epochs):
             t0 = time.time()
@@ -378,6 +384,13 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
                               f"stopped after saving {path}; resume with --ckpt {path}")
             done += 1
             if stop_after is not None and done >= stop_after:
+                break
+            longest = max(longest, time.time() - t0)
+            if epoch + 1 < cfg.train.num_epochs and should_stop_for_time(time.time() - t_start, longest,
+                                                                          cfg.train.time_limit):
+                print(f"time limit: stopping after epoch {epoch} ({(time.time() - t_start) / 60:.1f} of "
+                      f"{cfg.train.time_limit:g} min used, the longest epoch took {longest / 60:.1f} min); "
+                      f"resume with --ckpt {path if dctx.is_main else ''}".rstrip())
                 break
     except KeyboardInterrupt:
         if dctx.is_main:

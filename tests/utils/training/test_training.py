@@ -242,3 +242,26 @@ def test_other_channel_modes_train(tiny_dataset, tmp_path, channels, device):
     out = fit(_cfg(data, tmp_path / "ck", num_epochs=1, channels=channels, device=device.type), set(),
               show_progress=False)
     assert np.isfinite(out["history"][0]["train_loss"])
+
+
+def test_time_limit_arithmetic():
+    from utils.training.train import should_stop_for_time
+    assert not should_stop_for_time(100.0, 50.0, 0.0)  # 0: no limit
+    assert not should_stop_for_time(100.0, 50.0, 2.5)  # 150 s of 150: the next epoch just fits
+    assert should_stop_for_time(100.5, 50.0, 2.5)  # 150.5 s: it would not
+    assert should_stop_for_time(10.0, 200.0, 3.0)  # a long epoch decides, not the time used so far
+
+
+def test_time_limit_ends_the_run_after_the_last_epoch_that_fits(tiny_dataset, tmp_path, capsys):
+    data = tiny_dataset(4, 2, seed=11)
+    # 1e-6 min: no epoch fits after the first, whatever this machine's speed
+    fit(_cfg(data, tmp_path / "a", num_epochs=3, time_limit=1e-6), set(), show_progress=False)
+    out = capsys.readouterr().out
+    assert "time limit: stopping after epoch 0 " in out
+    assert f"resume with --ckpt {tmp_path / 'a' / 'hg_ckpt_0.pth'}" in out
+    assert (tmp_path / "a" / "hg_ckpt_0.pth").exists() and not (tmp_path / "a" / "hg_ckpt_1.pth").exists()
+    # a limit that is never reached changes nothing, and the last epoch never prints the line
+    res = fit(_cfg(data, tmp_path / "b", num_epochs=2, time_limit=1e6), set(), show_progress=False)
+    assert len(res["history"]) == 2 and "time limit" not in capsys.readouterr().out
+    res = fit(_cfg(data, tmp_path / "c", num_epochs=1, time_limit=1e-6), set(), show_progress=False)
+    assert len(res["history"]) == 1 and "time limit" not in capsys.readouterr().out

@@ -1,0 +1,230 @@
+"""One training round in one command: fresh generated data, a fine-tune from a checkpoint, an evaluation.
+
+``python -m utils.tools.train_round --out DIR --init CKPT --minutes M --seed S [--wide N] [--wide_physics N]
+[--report N] [--default DIR] [--workers W] [-- main.py flags]``
+
+What the shipped model's rounds did by hand (docs/results.md), sized to a time budget, so that a machine
+lent for minutes (a GPU, a faster CPU) spends them training rather than being set up:
+
+1. generates, with seeds never used before (``S``, ``S+1``, ``S+2``; training seeds are < 100000), a wide
+   procedural set (its validation split selects the best epoch), a wide physics set and a report-profile
+   procedural set, into ``DIR/wide_proc``, ``DIR/wide_phys`` and ``DIR/rep_proc``; a set already complete
+   with the same parameters is kept, one with other parameters is refused;
+2. links them and the default dataset (``--default``, generated into ``DIR/default`` when absent) with
+   ``data.synthetic.mix`` into ``DIR/mix``;
+3. runs ``main.py`` to fine-tune ``CKPT`` on the mix, with the wide recipe's flags (and any given after ``--``,
+   which win), ``--time_limit`` set to what is left of ``M`` minutes less ``--reserve`` for the evaluation,
+   and checkpoints in ``DIR/ckpts``;
+4. evaluates the round's best checkpoint on the default dataset's validation split (the report profile;
+   the wide split it was chosen on is not the one reported) and writes ``DIR/round.json``.
+
+The physics sets need MuJoCo; without it they are left out, and the round says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import os
+import re
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from data.files.atomic import atomic_write_bytes
+from data.files.errors import DatasetError, UserError
+from data.synthetic.seeds import TRAIN_SEED_LIMIT
+from utils.checkpoint import read_checkpoint
+
+ROOT = Path(__file__).resolve().parents[2]
+# the wide recipe of the shipped model's rounds (docs/results.md); the preprocessing and network size come
+# from the checkpoint being fine-tuned
+RECIPE = ["--rotate", "180", "--scale_aug", "0.3", "--warp_aug", "0.04", "--noise_aug", "0.03",
+          "--lr_step", "100000", "--num_epochs", "100000", "--log_dir", ""]
+# the rounds' schedule, lr 5e-4 then 5e-5, as phases of the time budget rather than epochs: how many epochs
+# fit is known only once training runs (a GPU, a fast or a slow CPU); (learning rate, share of the time)
+PHASES = ((5e-4, 0.7), (5e-5, 0.3))
+REPORT_LINE = re.compile(r"^ \* Recall\(%\): .*$", re.M)
+
+
+def _sets(a: argparse.Namespace) -> list[dict]:
+    """The generated sets of the round: name, generator parameters (as data.synthetic takes them)."""
+    from data.synthetic.generate import GenParams
+
+    out = []
+    for name, num, engine, profile, seed, val in (("wide_proc", a.wide, "procedural", "wide", a.seed, a.val),
+                                                  ("wide_phys", a.wide_physics, "physics", "wide", a.seed + 1, 0),
+                                                  ("rep_proc", a.report, "procedural", "report", a.seed + 2, 0)):
+        if num > 0:
+            frac = min(0.5, val / num) if val else 0.0
+            out.append({"name": name, "params": GenParams(num=num, seed=seed, engine=engine, profile=profile,
+                                                          val_fraction=frac)})
+    return out
+
+
+def _complete(folder: Path, params) -> bool:
+    """True when ``folder`` holds a finished set of exactly ``params``; a finished set of others is refused."""
+    meta = folder / "meta.json"
+    if not meta.is_file():
+        return False
+    old = json.loads(meta.read_text()).get("params")
+    if old != json.loads(json.dumps(params.to_dict())):
+        raise UserError(f"{folder} holds a generated set with other parameters; give another --out or remove it")
+    return True
+
+
+def _generate(folder: Path, params, workers: int, log) -> float:
+    from data.synthetic.generate import generate
+
+    if _complete(folder, params):
+        log(f"{folder.name}: complete, kept ({params.num} samples, seed {params.seed})")
+        return 0.0
+    t0 = time.perf_counter()
+    resume = (folder / ".synthetic" / "run.json").is_file()  # an interrupted round: finish its set
+    generate(folder, params, workers=workers, resume=resume, progress=True)
+    return time.perf_counter() - t0
+
+
+def _last_checkpoint(ckpts: Path) -> Path:
+    """The newest epoch checkpoint of a phase's folder (hg_ckpt_N.pth, largest N)."""
+    # hg_ckpt_N.prevK.pth are an earlier run's, kept aside by the checkpoint writer
+    found = sorted((p for p in ckpts.glob("hg_ckpt_*.pth") if re.fullmatch(r"hg_ckpt_\d+\.pth", p.name)),
+                   key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    if not found:
+        raise UserError(f"{ckpts}: the phase wrote no checkpoint")
+    return found[-1]
+
+
+def _has_samples(folder: Path) -> bool:
+    return any((folder / s).is_dir() and any((folder / s).glob("*.tif")) for s in ("train_dataset", "val_dataset"))
+
+
+def _run(cmd: list[str], log) -> str:
+    """Run ``cmd`` (a main.py invocation) with its output passed through; its stdout, or UserError on failure."""
+    log("$ " + shlex.join(cmd))
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, bufsize=1)
+    lines = []
+    for line in p.stdout:
+        sys.stdout.write(line)
+        sys.stdout.flush()
+        lines.append(line)
+    if p.wait() != 0:
+        raise UserError(f"{cmd[1]} exited with {p.returncode}; the round stops here (rerun the same command to "
+                        f"continue: complete sets are kept)")
+    return "".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    extra: list[str] = []
+    if "--" in argv:
+        k = argv.index("--")
+        argv, extra = argv[:k], argv[k + 1:]
+    ap = argparse.ArgumentParser(prog="python -m utils.tools.train_round", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, type=Path, help="the round's folder (data, mix, checkpoints, round.json)")
+    ap.add_argument("--init", required=True, help="checkpoint to fine-tune (its preprocessing and size are kept)")
+    ap.add_argument("--minutes", type=float, required=True, help="the whole round's budget: generation, training "
+                                                                 "and evaluation")
+    ap.add_argument("--seed", type=int, required=True,
+                    help=f"seed of the first set (S, S+1, S+2 for the three); < {TRAIN_SEED_LIMIT} and not one an "
+                         "earlier round used (docs/results.md lists them)")
+    ap.add_argument("--wide", type=int, default=6000, help="wide procedural samples (default 6000)")
+    ap.add_argument("--wide_physics", type=int, default=600, help="wide physics samples (default 600; 0 = none)")
+    ap.add_argument("--report", type=int, default=600, help="report-profile procedural samples (default 600)")
+    ap.add_argument("--val", type=int, default=200, help="validation samples, from the wide procedural set")
+    ap.add_argument("--default", type=Path, default=ROOT / "data",
+                    help="the default dataset (its train split is mixed in, its val split reported); generated "
+                         "into OUT/default when it holds no samples")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="processes for generation and the data loader (default: all cores)")
+    ap.add_argument("--reserve", type=float, default=1.0, help="minutes kept for the final evaluation")
+    a = ap.parse_args(argv)
+    t_start = time.perf_counter()
+
+    def log(s: str) -> None:
+        print(f"[round {(time.perf_counter() - t_start) / 60:5.1f} min] {s}", flush=True)
+
+    try:
+        if not 0 <= a.seed or a.seed + 2 >= TRAIN_SEED_LIMIT:
+            raise UserError(f"--seed {a.seed}: the round uses seeds S..S+2, which must lie in "
+                            f"0..{TRAIN_SEED_LIMIT - 1} (larger seeds are kept for the benchmark)")
+        if a.minutes <= a.reserve:
+            raise UserError(f"--minutes {a.minutes:g} leaves nothing to train after --reserve {a.reserve:g}")
+        if min(a.wide, a.wide_physics, a.report, a.val) < 0 or a.wide < 1 or a.workers < 1:
+            raise UserError("--wide and --workers must be at least 1; --wide_physics, --report and --val 0 or more")
+        if not Path(a.init).is_file():
+            raise UserError(f"--init {a.init}: no such checkpoint")
+        a.out.mkdir(parents=True, exist_ok=True)
+        has_mujoco = importlib.util.find_spec("mujoco") is not None
+        sets = _sets(a)
+        if not has_mujoco and any(s["params"].engine == "physics" for s in sets):
+            log(f"mujoco is not installed: the wide physics set ({a.wide_physics} samples) is left out")
+            sets = [s for s in sets if s["params"].engine != "physics"]
+        record: dict = {"init": str(a.init), "seed": a.seed, "minutes": a.minutes, "sets": {}, "workers": a.workers}
+        for s in sets:
+            took = _generate(a.out / s["name"], s["params"], a.workers, log)
+            record["sets"][s["name"]] = {"num": s["params"].num, "seed": s["params"].seed,
+                                         "engine": s["params"].engine, "profile": s["params"].profile,
+                                         "seconds": round(took, 1)}
+        default = a.default
+        if not _has_samples(default):
+            if not has_mujoco:
+                raise UserError(f"--default {default} holds no samples, and generating the default dataset needs "
+                                f"mujoco; give a dataset folder with --default")
+            from data.synthetic.generate import GenParams
+
+            default = a.out / "default"
+            log(f"{a.default} holds no samples: generating the default dataset into {default}")
+            _generate(default, GenParams(), a.workers, log)  # seed 0, physics: what get_dataset.sh makes
+        from data.synthetic.mix import mix
+
+        mixed = a.out / "mix"
+        sources = [a.out / s["name"] for s in sets] + [default]
+        rec = mix(mixed, sources, val_sources=[a.out / "wide_proc"], force=mixed.exists())
+        record["mix"] = {k: rec[k] for k in ("train", "val") if k in rec}
+        left = a.minutes - a.reserve - (time.perf_counter() - t_start) / 60
+        if left <= 0:
+            raise UserError(f"generation used the whole budget ({(time.perf_counter() - t_start) / 60:.1f} min of "
+                            f"{a.minutes:g}): rerun with a larger --minutes (the sets are kept) or fewer samples")
+        log(f"training for at most {left:.1f} min")
+        record["train"] = []
+        start, best, best_score = str(a.init), None, -math.inf
+        for k, (lr, share) in enumerate(PHASES):
+            # each phase gets its share of what is left now (an earlier phase may end early)
+            left = a.minutes - a.reserve - (time.perf_counter() - t_start) / 60
+            limit = left * share / sum(s for _, s in PHASES[k:])
+            ckpts = a.out / f"ckpts_phase{k + 1}"
+            cmd = [sys.executable, "main.py", "--data_dir", str(mixed), "--ckpt", start, "--finetune", "True",
+                   "--ckpt_dir", str(ckpts), "--workers", str(min(a.workers, 16)), *RECIPE, "--lr", f"{lr:g}",
+                   "--time_limit", f"{limit:.3f}", *extra]
+            t_train = time.perf_counter()
+            log(f"phase {k + 1}: lr {lr:g} for at most {limit:.1f} min")
+            _run(cmd, log)
+            last = _last_checkpoint(ckpts)
+            phase_best = ckpts / "best_ckpt" / "model.pth"
+            score = float(read_checkpoint(phase_best).get("best_score", -math.inf))
+            record["train"].append({"command": cmd[1:], "seconds": round(time.perf_counter() - t_train, 1),
+                                    "best": str(phase_best), "best_score": score, "last": str(last)})
+            if score > best_score:
+                best, best_score = phase_best, score
+            start = str(last)  # the next phase goes on from where this one ended, not from its best
+        record["best"] = str(best)
+        out = _run([sys.executable, "main.py", "--train", "False", "--ckpt", str(best), "--data_dir", str(default),
+                    "--workers", str(min(a.workers, 8))], log)
+        m = REPORT_LINE.findall(out)
+        record["default_val"] = m[-1] if m else None
+        record["seconds"] = round(time.perf_counter() - t_start, 1)
+        atomic_write_bytes(a.out / "round.json", (json.dumps(record, indent=1) + "\n").encode())
+        log(f"done: best checkpoint {best}; on the default val split:{m[-1] if m else ' (no report line)'}")
+    except (UserError, DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
