@@ -60,7 +60,8 @@ def make_loader(ds: CornerDataset, cfg: Config, shuffle: bool, device: torch.dev
                 generator: torch.Generator | None = None, sampler=None, train: bool = False) -> DataLoader:
     # BatchNorm cannot train on a lone sample whose innermost hourglass level is 1x1
     bs = cfg.train.batch_size
-    lone_last = train and bs > 1 and len(ds) % bs == 1 and cfg.data.input_size < 128
+    n = len(sampler) if sampler is not None else len(ds)  # what one pass yields (a subset, a rank's share)
+    lone_last = train and bs > 1 and n % bs == 1 and cfg.data.input_size < 128
     return DataLoader(ds, batch_size=bs, shuffle=shuffle if sampler is None else False,
                       sampler=sampler, num_workers=cfg.data.workers, collate_fn=collate,
                       pin_memory=device.type == "cuda", generator=generator,

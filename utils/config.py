@@ -87,6 +87,9 @@ class TrainSettings:
     ckpt_dir: str = opt("checkpoints/", "where hg_ckpt_{epoch}.pth and best_ckpt/model.pth are written", path=True)
     log_dir: str = opt("logs/", "TensorBoard log folder", path=True)
     log_images: bool = opt(True, "write input/target/prediction images to TensorBoard each epoch")
+    epoch_samples: int = opt(0, "training samples per epoch (0 = the whole split): the epochs walk through a "
+                                "shuffled order of the split this many at a time; shorter epochs for large sets "
+                                "and finer --time_limit steps")
     time_limit: float = opt(0.0, "minutes: end the run after the last epoch that fits (each epoch's length "
                                  "taken as the longest so far), so that it ends inside a session or a lease "
                                  "(0 = none); resume with --ckpt", restore=False)
@@ -334,7 +337,7 @@ def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
         if v[k] < low:
             extra = ": the hourglass pools the input 64 times" if k == "input_size" else ""
             raise bad(k, f"must be at least {low}{extra}")
-    for k in ("workers", "max_samples", "seed"):
+    for k in ("workers", "max_samples", "seed", "epoch_samples"):
         if v[k] < 0:
             raise bad(k, "must be 0 or more")
     if v["features"] < 8 or v["features"] % 2:

@@ -1,7 +1,7 @@
 """One training round in one command: fresh generated data, a fine-tune from a checkpoint, an evaluation.
 
 ``python -m utils.tools.train_round --out DIR --init CKPT --minutes M --seed S [--wide N] [--wide_physics N]
-[--report N] [--default DIR] [--workers W] [-- main.py flags]``
+[--report N] [--add DIR ...] [--default DIR] [--workers W] [-- main.py flags]``
 
 What the shipped model's rounds did by hand (docs/results.md), sized to a time budget, so that a machine
 lent for minutes (a GPU, a faster CPU) spends them training rather than being set up:
@@ -10,8 +10,9 @@ lent for minutes (a GPU, a faster CPU) spends them training rather than being se
    procedural set (its validation split selects the best epoch), a wide physics set and a report-profile
    procedural set, into ``DIR/wide_proc``, ``DIR/wide_phys`` and ``DIR/rep_proc``; a set already complete
    with the same parameters is kept, one with other parameters is refused;
-2. links them and the default dataset (``--default``, generated into ``DIR/default`` when absent) with
-   ``data.synthetic.mix`` into ``DIR/mix``;
+2. links them, any ``--add`` datasets (your own labelled frames, an earlier round's sets) and the default
+   dataset (``--default``, generated into ``DIR/default`` when absent) with ``data.synthetic.mix`` into
+   ``DIR/mix`` (training splits; the validation split is the wide procedural set's);
 3. runs ``main.py`` to fine-tune ``CKPT`` on the mix, with the wide recipe's flags (and any given after ``--``,
    which win), ``--time_limit`` set to what is left of ``M`` minutes less ``--reserve`` for the evaluation,
    and checkpoints in ``DIR/ckpts``;
@@ -139,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--default", type=Path, default=ROOT / "data",
                     help="the default dataset (its train split is mixed in, its val split reported); generated "
                          "into OUT/default when it holds no samples")
+    ap.add_argument("--add", type=Path, action="append", default=[], metavar="DIR",
+                    help="a dataset of your own (or an earlier round's set) whose train split is mixed in too; "
+                         "repeatable")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                     help="processes for generation and the data loader (default: all cores)")
     ap.add_argument("--reserve", type=float, default=1.0, help="minutes kept for the final evaluation")
@@ -158,13 +162,17 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError("--wide and --workers must be at least 1; --wide_physics, --report and --val 0 or more")
         if not Path(a.init).is_file():
             raise UserError(f"--init {a.init}: no such checkpoint")
+        for d in a.add:
+            if not _has_samples(d):
+                raise UserError(f"--add {d}: no samples in {d}/train_dataset or {d}/val_dataset")
         a.out.mkdir(parents=True, exist_ok=True)
         has_mujoco = importlib.util.find_spec("mujoco") is not None
         sets = _sets(a)
         if not has_mujoco and any(s["params"].engine == "physics" for s in sets):
             log(f"mujoco is not installed: the wide physics set ({a.wide_physics} samples) is left out")
             sets = [s for s in sets if s["params"].engine != "physics"]
-        record: dict = {"init": str(a.init), "seed": a.seed, "minutes": a.minutes, "sets": {}, "workers": a.workers}
+        record: dict = {"init": str(a.init), "seed": a.seed, "minutes": a.minutes, "sets": {}, "workers": a.workers,
+                        "added": [str(d) for d in a.add]}
         for s in sets:
             took = _generate(a.out / s["name"], s["params"], a.workers, log)
             record["sets"][s["name"]] = {"num": s["params"].num, "seed": s["params"].seed,
@@ -183,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         from data.synthetic.mix import mix
 
         mixed = a.out / "mix"
-        sources = [a.out / s["name"] for s in sets] + [default]
+        sources = [a.out / s["name"] for s in sets] + list(a.add) + [default]
         rec = mix(mixed, sources, val_sources=[a.out / "wide_proc"], force=mixed.exists())
         record["mix"] = {k: rec[k] for k in ("train", "val") if k in rec}
         left = a.minutes - a.reserve - (time.perf_counter() - t_start) / 60

@@ -27,12 +27,13 @@ from utils.builders import (
     restore_training_settings,
 )
 from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, save_checkpoint
-from utils.config import Config
+from utils.config import Config, ConfigError
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line, precisions
 from utils.runtime import emulated_bf16_warning, memory_format, needs_grad_scaler, pick_device, resolve_precision
 from utils.training import distributed as ddp
 from utils.training.epoch import EvalSettings, evaluate, train_one_epoch
+from utils.training.sampling import EpochSubsetSampler
 
 
 def seed_everything(seed: int) -> None:
@@ -331,6 +332,9 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     tb = TensorBoard(cfg.train.log_dir, enabled=bool(cfg.train.log_dir) and dctx.is_main)
     shuffle_gen = torch.Generator()
     dist_sampler = ddp.train_sampler(train_ds, dctx, cfg.train.seed)
+    if dist_sampler is not None and cfg.train.epoch_samples:
+        raise ConfigError("--epoch_samples is not supported with several processes (torchrun): each process "
+                          "shards the whole split")
     val_loader = make_loader(val_ds, cfg, shuffle=False, device=device, sampler=ddp.eval_sampler(val_ds, dctx))
     print(f"training on {len(train_ds)} samples, validating on {len(val_ds)}; device {device}, "
           f"precision {precision}, input {cfg.data.input_size}px, channels {cfg.data.channels}")
@@ -343,8 +347,11 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             shuffle_gen.manual_seed(cfg.train.seed * 1_000_003 + epoch)
             if dist_sampler is not None:
                 dist_sampler.set_epoch(epoch)
+            sampler = dist_sampler
+            if sampler is None and 0 < cfg.train.epoch_samples < len(train_ds):
+                sampler = EpochSubsetSampler(len(train_ds), cfg.train.epoch_samples, epoch, cfg.train.seed)
             loader = make_loader(train_ds, cfg, shuffle=True, device=device, generator=shuffle_gen,
-                                 sampler=dist_sampler, train=True)
+                                 sampler=sampler, train=True)
             tm = train_one_epoch(net, loader, optimizer, device, precision, cfg.train.stack_loss, ev, epoch,
                                  scaler=scaler, mem_format=mem, show_progress=show_progress,
                                  keep_scores=dctx.enabled)

@@ -19,9 +19,11 @@ def round_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("round")
     init = tiny_checkpoint(root / "init.pth")
     default = write_dataset(root / "default", 4, 2, seed=1)
+    own = write_dataset(root / "own", 3, 1, seed=2)  # a lab's own labelled frames
     out = root / "r"
     argv = ["--out", str(out), "--init", str(init), "--minutes", "30", "--seed", "41000", "--wide", "6",
             "--wide_physics", "2", "--report", "2", "--val", "2", "--default", str(default), "--workers", "2",
+            "--add", str(own),
             "--", "--num_epochs", "1", "--batch_size", "2"]
     assert train_round.main(argv) == 0
     return {"out": out, "argv": argv, "default": default, "init": init}
@@ -35,8 +37,9 @@ def test_round_generates_fresh_seeds_mixes_and_trains_two_phases(round_dir):
         "rep_proc": (41002, "procedural", "report", 2)}
     for name, v in rec["sets"].items():  # what each set's meta.json says, not only the record
         assert json.loads((out / name / "meta.json").read_text())["seed"] == v["seed"]
-    # train: 4 + 2 + 2 + the default's 4; val: the wide set's 2 only (the default's val split is reported)
-    assert rec["mix"] == {"train": 12, "val": 2}
+    # train: 4 + 2 + 2 + the added set's 3 + the default's 4; val: the wide set's 2 only (the default's val
+    # split is reported)
+    assert rec["mix"] == {"train": 15, "val": 2}
     assert len(rec["train"]) == 2
     for c, lr in zip(rec["train"], (5e-4, 5e-5)):  # the last --lr given is the one argparse keeps
         cmd = c["command"]
@@ -73,6 +76,7 @@ def test_a_rerun_keeps_complete_sets_and_refuses_other_parameters(round_dir, cap
     (["--seed", "900001"], "--seed 900001"),
     (["--minutes", "1"], "--minutes 1 leaves nothing to train after --reserve 1"),
     (["--init", "nowhere.pth"], "--init nowhere.pth: no such checkpoint"),
+    (["--add", "nowhere"], "--add nowhere: no samples"),
 ])
 def test_bad_arguments_are_one_line(argv, words, tmp_path, capsys):
     base = {"--out": str(tmp_path / "o"), "--init": str(tiny_checkpoint(tmp_path / "i.pth")), "--minutes": "5",

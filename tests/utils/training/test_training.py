@@ -265,3 +265,46 @@ def test_time_limit_ends_the_run_after_the_last_epoch_that_fits(tiny_dataset, tm
     assert len(res["history"]) == 2 and "time limit" not in capsys.readouterr().out
     res = fit(_cfg(data, tmp_path / "c", num_epochs=1, time_limit=1e-6), set(), show_progress=False)
     assert len(res["history"]) == 1 and "time limit" not in capsys.readouterr().out
+
+
+def test_epoch_indices_walk_a_shuffled_order():
+    from utils.training.sampling import epoch_indices
+
+    order0 = [int(i) for i in np.random.default_rng([3, 0]).permutation(7)]
+    order1 = [int(i) for i in np.random.default_rng([3, 1]).permutation(7)]
+    assert epoch_indices(7, 5, 0, 3) == order0[:5]
+    assert epoch_indices(7, 5, 1, 3) == order0[5:] + order1[:3]  # the next order begins where one ends
+    assert epoch_indices(7, 5, 2, 3) == order1[3:] + [int(i) for i in np.random.default_rng([3, 2]).permutation(7)][:1]
+    assert sorted(epoch_indices(7, 5, 0, 3) + epoch_indices(7, 5, 1, 3)[:2]) == list(range(7))
+    assert epoch_indices(7, 7, 4, 3) == [int(i) for i in np.random.default_rng([3, 4]).permutation(7)]  # whole split
+    assert epoch_indices(0, 5, 0, 3) == []
+
+
+def test_epoch_samples_trains_on_the_epochs_subsets_and_resumes_identically(tiny_dataset, tmp_path, monkeypatch):
+    from utils.training import train as train_mod
+    from utils.training.sampling import epoch_indices
+
+    data = tiny_dataset(6, 2, seed=12)
+    seen: list[list[int]] = []
+    real = train_mod.EpochSubsetSampler
+
+    class Recording(real):
+        def __iter__(self):
+            seen.append(list(self.idx))
+            return super().__iter__()
+
+    monkeypatch.setattr(train_mod, "EpochSubsetSampler", Recording)
+    # 5 of 6 with batch 2: the epoch's lone last sample, which BatchNorm at 64 px cannot train on, must be
+    # dropped (the split's 6 would not need it)
+    full = fit(_cfg(data, tmp_path / "a", num_epochs=3, epoch_samples=5), set(), show_progress=False)
+    assert seen == [epoch_indices(6, 5, e, 3) for e in range(3)]
+    seen.clear()
+    fit(_cfg(data, tmp_path / "b", num_epochs=3, epoch_samples=5), set(), show_progress=False, stop_after=1)
+    resumed = fit(_cfg(data, tmp_path / "b", num_epochs=3, epoch_samples=5,
+                       ckpt=str(tmp_path / "b" / "hg_ckpt_0.pth")), {"ckpt"}, show_progress=False)
+    assert seen[1:] == [epoch_indices(6, 5, e, 3) for e in (1, 2)]
+    assert [h["train_loss"] for h in resumed["history"]] == [h["train_loss"] for h in full["history"]]
+    # 0 or a count of at least the split: the whole split each epoch, as before
+    seen.clear()
+    fit(_cfg(data, tmp_path / "c", num_epochs=1, epoch_samples=6), set(), show_progress=False)
+    assert seen == []
