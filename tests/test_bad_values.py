@@ -37,6 +37,8 @@ BAD = [  # (flags, what the one line must contain)
     (["--lr_gamma", "0"], "--lr_gamma 0"),
     (["--lr_gamma", "1.5"], "--lr_gamma 1.5"),
     (["--time_limit", "-1"], "--time_limit -1"),
+    (["--epoch_samples", "-1"], "--epoch_samples -1"),
+    (["--epoch_samples", "3", "--batch_size", "4"], "--epoch_samples 3"),
     (["--rotate", "-5"], "--rotate -5"),
     (["--scale_aug", "-0.1"], "--scale_aug -0.1"),
     (["--warp_aug", "0.5"], "--warp_aug 0.5"),

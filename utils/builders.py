@@ -22,6 +22,7 @@ from utils.config import (  # noqa: F401 (NOT_RESTORED is also read from here)
     NOT_RESTORED,
     PATH_KEYS,
     Config,
+    ConfigError,
     check_stored_keys,
     stored_flags,
     validate_config,
@@ -71,6 +72,9 @@ def make_loader(ds: CornerDataset, cfg: Config, shuffle: bool, device: torch.dev
 def check_sizes(cfg: Config, origin: dict[str, str] | None = None) -> None:
     """Refuse settings the network cannot train with, before any work is done (one line naming the flag)."""
     validate_config(cfg, origin)
+    if cfg.run.train and cfg.train.epoch_samples and env_rank()[2] > 1:
+        raise ConfigError("--epoch_samples is not supported with several processes (torchrun): each process "
+                          "shards the whole split")
 
 
 def model_from_dict(model_config: dict) -> StackedHourglass:

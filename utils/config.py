@@ -345,6 +345,8 @@ def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
     for k in ("lr", "min_distance", "match_px", "f1_px"):
         if v[k] <= 0:
             raise bad(k, "must be greater than 0")
+    if 0 < v["epoch_samples"] < v["batch_size"]:
+        raise bad("epoch_samples", f"must be 0 (the whole split) or at least --batch_size ({v['batch_size']})")
     if v["time_limit"] < 0:
         raise bad("time_limit", "must be 0 (none) or more minutes")
     if not 0 < v["lr_gamma"] <= 1:

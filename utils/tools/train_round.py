@@ -13,9 +13,11 @@ lent for minutes (a GPU, a faster CPU) spends them training rather than being se
 2. links them, any ``--add`` datasets (your own labelled frames, an earlier round's sets) and the default
    dataset (``--default``, generated into ``DIR/default`` when absent) with ``data.synthetic.mix`` into
    ``DIR/mix`` (training splits; the validation split is the wide procedural set's);
-3. runs ``main.py`` to fine-tune ``CKPT`` on the mix, with the wide recipe's flags (and any given after ``--``,
-   which win), ``--time_limit`` set to what is left of ``M`` minutes less ``--reserve`` for the evaluation,
-   and checkpoints in ``DIR/ckpts``;
+3. runs ``main.py`` to fine-tune ``CKPT`` on the mix with the wide recipe's flags (any given after ``--`` win)
+   in two phases of what is left of ``M`` minutes less ``--reserve``: lr 5e-4 for 70% of it, then the run
+   resumed at 5e-5 (optimizer state and epoch count kept) for the rest, each ended by ``--time_limit``;
+   checkpoints in ``DIR/ckpts`` (an earlier run's folder is kept as ``ckpts.prevK``), the best epoch chosen on
+   the wide set's validation split;
 4. evaluates the round's best checkpoint on the default dataset's validation split (the report profile;
    the wide split it was chosen on is not the one reported) and writes ``DIR/round.json``.
 
@@ -39,16 +41,20 @@ from pathlib import Path
 from data.files.atomic import atomic_write_bytes
 from data.files.errors import DatasetError, UserError
 from data.synthetic.seeds import TRAIN_SEED_LIMIT
-from utils.checkpoint import read_checkpoint
+from utils.checkpoint import CheckpointError, read_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 # the wide recipe of the shipped model's rounds (docs/results.md); the preprocessing and network size come
 # from the checkpoint being fine-tuned
-RECIPE = ["--rotate", "180", "--scale_aug", "0.3", "--warp_aug", "0.04", "--noise_aug", "0.03",
-          "--lr_step", "100000", "--num_epochs", "100000", "--log_dir", ""]
+RECIPE = ["--batch_size", "4", "--rotate", "180", "--scale_aug", "0.3", "--warp_aug", "0.04", "--noise_aug", "0.03",
+          "--lr_step", "100000", "--log_dir", ""]
 # the rounds' schedule, lr 5e-4 then 5e-5, as phases of the time budget rather than epochs: how many epochs
 # fit is known only once training runs (a GPU, a fast or a slow CPU); (learning rate, share of the time)
 PHASES = ((5e-4, 0.7), (5e-5, 0.3))
+# the round sets these itself; given after `--` they would break the chaining of its phases
+OWN_FLAGS = ("--ckpt", "--ckpt_dir", "--data_dir", "--finetune", "--time_limit", "--train", "--num_epochs")
+NO_EPOCH_CAP = 100_000
+MIN_LIMIT = 0.001  # minutes: --time_limit 0 means none
 REPORT_LINE = re.compile(r"^ \* Recall\(%\): .*$", re.M)
 
 
@@ -68,14 +74,15 @@ def _sets(a: argparse.Namespace) -> list[dict]:
 
 
 def _complete(folder: Path, params) -> bool:
-    """True when ``folder`` holds a finished set of exactly ``params``; a finished set of others is refused."""
-    meta = folder / "meta.json"
-    if not meta.is_file():
-        return False
-    old = json.loads(meta.read_text()).get("params")
-    if old != json.loads(json.dumps(params.to_dict())):
+    """True when ``folder`` holds a finished set of exactly ``params``; a set of others, finished or
+    interrupted, is refused."""
+    want = json.loads(json.dumps(params.to_dict()))
+    meta, partial = folder / "meta.json", folder / ".synthetic" / "run.json"
+    old = (json.loads(meta.read_text()).get("params") if meta.is_file()
+           else json.loads(partial.read_text()) if partial.is_file() else want)
+    if old != want:
         raise UserError(f"{folder} holds a generated set with other parameters; give another --out or remove it")
-    return True
+    return meta.is_file()
 
 
 def _generate(folder: Path, params, workers: int, log) -> float:
@@ -100,8 +107,33 @@ def _last_checkpoint(ckpts: Path) -> Path:
     return found[-1]
 
 
-def _has_samples(folder: Path) -> bool:
-    return any((folder / s).is_dir() and any((folder / s).glob("*.tif")) for s in ("train_dataset", "val_dataset"))
+def _has_samples(folder: Path, split: str | None = None) -> bool:
+    """Labelled samples in ``folder``'s split (either split when None), by the loader's own rule."""
+    from data.files.layout import list_samples
+
+    for s in [split] if split else ["train_dataset", "val_dataset"]:
+        try:
+            if (folder / s).is_dir() and list_samples(folder / s):
+                return True
+        except (DatasetError, OSError):
+            continue
+    return False
+
+
+def _fresh_folder(folder: Path, log) -> None:
+    """An earlier run's checkpoint folder is kept, renamed ``NAME.prevK``; this run starts an empty one."""
+    if folder.is_dir() and any(folder.iterdir()):
+        k = 1
+        while folder.with_name(f"{folder.name}.prev{k}").exists():
+            k += 1
+        aside = folder.with_name(f"{folder.name}.prev{k}")
+        folder.rename(aside)
+        log(f"{folder} held an earlier run's checkpoints: kept as {aside}")
+
+
+def _epoch_seconds(ckpt: Path, since_epoch: int) -> list[float]:
+    """Seconds of each epoch from ``since_epoch`` on, from a checkpoint's history."""
+    return [float(h["seconds"]) for h in read_checkpoint(ckpt).get("history", []) if h["epoch"] >= since_epoch]
 
 
 def _run(cmd: list[str], log) -> str:
@@ -146,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                     help="processes for generation and the data loader (default: all cores)")
     ap.add_argument("--reserve", type=float, default=1.0, help="minutes kept for the final evaluation")
+    ap.add_argument("--max_epochs", type=int, default=0,
+                    help="at most this many epochs a phase (default 0: as many as the time allows)")
     a = ap.parse_args(argv)
     t_start = time.perf_counter()
 
@@ -158,13 +192,25 @@ def main(argv: list[str] | None = None) -> int:
                             f"0..{TRAIN_SEED_LIMIT - 1} (larger seeds are kept for the benchmark)")
         if a.minutes <= a.reserve:
             raise UserError(f"--minutes {a.minutes:g} leaves nothing to train after --reserve {a.reserve:g}")
-        if min(a.wide, a.wide_physics, a.report, a.val) < 0 or a.wide < 1 or a.workers < 1:
-            raise UserError("--wide and --workers must be at least 1; --wide_physics, --report and --val 0 or more")
+        if min(a.wide_physics, a.report, a.max_epochs) < 0 or a.val < 1 or a.wide < 2 * a.val or a.workers < 1:
+            raise UserError(f"--val must be at least 1 and --wide at least twice --val (the best epoch is chosen on "
+                            f"the wide set's validation split), --workers at least 1, --wide_physics, --report and "
+                            f"--max_epochs 0 or more; got --wide {a.wide} --val {a.val} --workers {a.workers}")
+        bad = [f for f in extra if f.split("=")[0] in OWN_FLAGS]
+        if bad:
+            raise UserError(f"{bad[0].split('=')[0]} after `--`: the round sets it (use --out, --init, --default)")
+        a.out, a.default = a.out.resolve(), a.default.resolve()
+        a.add = [d.resolve() for d in a.add]
         if not Path(a.init).is_file():
             raise UserError(f"--init {a.init}: no such checkpoint")
+        a.init = str(Path(a.init).resolve())
+        read_checkpoint(a.init)  # a broken file is refused now, not after the generation
         for d in a.add:
             if not _has_samples(d):
-                raise UserError(f"--add {d}: no samples in {d}/train_dataset or {d}/val_dataset")
+                raise UserError(f"--add {d}: no labelled samples in {d}/train_dataset or {d}/val_dataset")
+        if _has_samples(a.default, "train_dataset") and not _has_samples(a.default, "val_dataset"):
+            raise UserError(f"--default {a.default}: no labelled samples in val_dataset/, the split the round "
+                            f"reports")
         a.out.mkdir(parents=True, exist_ok=True)
         has_mujoco = importlib.util.find_spec("mujoco") is not None
         sets = _sets(a)
@@ -199,28 +245,40 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"generation used the whole budget ({(time.perf_counter() - t_start) / 60:.1f} min of "
                             f"{a.minutes:g}): rerun with a larger --minutes (the sets are kept) or fewer samples")
         log(f"training for at most {left:.1f} min")
+        ckpts = a.out / "ckpts"
+        _fresh_folder(ckpts, log)
         record["train"] = []
-        start, best, best_score = str(a.init), None, -math.inf
+        start, first_epoch, overhead, longest = str(a.init), 0, 0.0, 0.0
         for k, (lr, share) in enumerate(PHASES):
-            # each phase gets its share of what is left now (an earlier phase may end early)
+            # each phase gets its share of what is left now (an earlier one may have ended early)
             left = a.minutes - a.reserve - (time.perf_counter() - t_start) / 60
-            limit = left * share / sum(s for _, s in PHASES[k:])
-            ckpts = a.out / f"ckpts_phase{k + 1}"
-            cmd = [sys.executable, "main.py", "--data_dir", str(mixed), "--ckpt", start, "--finetune", "True",
-                   "--ckpt_dir", str(ckpts), "--workers", str(min(a.workers, 16)), *RECIPE, "--lr", f"{lr:g}",
-                   "--time_limit", f"{limit:.3f}", *extra]
-            t_train = time.perf_counter()
+            limit = left * share / sum(sh for _, sh in PHASES[k:]) - overhead / 60
+            if k and limit < longest / 60:  # a phase runs one epoch whatever its limit: it would overrun
+                log(f"phase {k + 1} skipped: {max(limit, 0):.1f} min left, an epoch takes {longest / 60:.1f}")
+                record["train"].append({"phase": k + 1, "skipped": True})
+                break
+            # phase 1 fine-tunes --init with a fresh optimizer; later ones resume the run (its optimizer
+            # state, epoch count and best checkpoint) with the lower rate
+            how = ["--finetune", "True"] if k == 0 else []
+            epochs = first_epoch + (a.max_epochs or NO_EPOCH_CAP)
+            cmd = [sys.executable, "main.py", "--data_dir", str(mixed), "--ckpt", start, *how, "--ckpt_dir",
+                   str(ckpts), "--workers", str(min(a.workers, 16)), *RECIPE, "--num_epochs", str(epochs), "--lr",
+                   f"{lr:g}", "--time_limit", f"{max(limit, MIN_LIMIT):.3f}", *extra]
+            t_phase = time.perf_counter()
             log(f"phase {k + 1}: lr {lr:g} for at most {limit:.1f} min")
             _run(cmd, log)
             last = _last_checkpoint(ckpts)
-            phase_best = ckpts / "best_ckpt" / "model.pth"
-            score = float(read_checkpoint(phase_best).get("best_score", -math.inf))
-            record["train"].append({"command": cmd[1:], "seconds": round(time.perf_counter() - t_train, 1),
-                                    "best": str(phase_best), "best_score": score, "last": str(last)})
-            if score > best_score:
-                best, best_score = phase_best, score
-            start = str(last)  # the next phase goes on from where this one ended, not from its best
+            wall = time.perf_counter() - t_phase
+            secs = _epoch_seconds(last, first_epoch)
+            longest = max([longest, *secs])
+            overhead = max(0.0, wall - sum(secs))  # start-up, validation bookkeeping, checkpoint writes
+            record["train"].append({"phase": k + 1, "command": cmd[1:], "seconds": round(wall, 1),
+                                    "epochs": len(secs), "last": str(last)})
+            start, first_epoch = str(last), int(read_checkpoint(last)["epoch"]) + 1
+        best = ckpts / "best_ckpt" / "model.pth"
         record["best"] = str(best)
+        record["best_score"] = float(read_checkpoint(best).get("best_score", math.nan))
+        atomic_write_bytes(a.out / "round.json", (json.dumps(record, indent=1) + "\n").encode())  # before the eval
         out = _run([sys.executable, "main.py", "--train", "False", "--ckpt", str(best), "--data_dir", str(default),
                     "--workers", str(min(a.workers, 8))], log)
         m = REPORT_LINE.findall(out)
@@ -228,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         record["seconds"] = round(time.perf_counter() - t_start, 1)
         atomic_write_bytes(a.out / "round.json", (json.dumps(record, indent=1) + "\n").encode())
         log(f"done: best checkpoint {best}; on the default val split:{m[-1] if m else ' (no report line)'}")
-    except (UserError, DatasetError) as e:
+    except (UserError, DatasetError, CheckpointError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

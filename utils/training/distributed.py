@@ -151,6 +151,16 @@ def reduce_summary(summary: dict, scores: list[ImageScore], ctx: DistContext) ->
     return out
 
 
+def rank0_decides(flag: bool, ctx: DistContext) -> bool:
+    """Rank 0's ``flag`` on every process: a decision each rank would take on its own clock (stop now?)
+    must be one, or the ranks that go on wait forever in the next all-reduce."""
+    if not ctx.enabled:
+        return flag
+    box = [bool(flag)]
+    dist.broadcast_object_list(box, src=0)
+    return bool(box[0])
+
+
 def barrier(ctx: DistContext) -> None:
     if ctx.enabled:
         dist.barrier()

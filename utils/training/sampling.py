@@ -10,9 +10,10 @@ def epoch_indices(total: int, per_epoch: int, epoch: int, seed: int) -> list[int
     """The samples of ``epoch`` when each takes ``per_epoch`` of ``total``.
 
     The epochs walk through a shuffled order of the whole split, ``per_epoch`` at a time, and a new order
-    begins where one ends (order ``c`` is a permutation drawn from ``(seed, c)``): every sample is seen once
-    in each ``ceil(total / per_epoch)`` epochs, none twice within an epoch unless ``per_epoch`` > ``total``,
-    and an epoch's samples depend only on its number (a resumed run draws the same ones).
+    begins where one ends (order ``c`` is a permutation drawn from ``(seed, c)``): each pass through an order
+    shows every sample once, an epoch repeats a sample only where it spans the end of one order and the
+    start of the next (or when ``per_epoch`` > ``total``), and an epoch's samples depend only on its number
+    (a resumed run draws the same ones).
     """
     if total <= 0 or per_epoch <= 0:
         return []

@@ -27,7 +27,7 @@ from utils.builders import (
     restore_training_settings,
 )
 from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, save_checkpoint
-from utils.config import Config, ConfigError
+from utils.config import Config
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line, precisions
 from utils.runtime import emulated_bf16_warning, memory_format, needs_grad_scaler, pick_device, resolve_precision
@@ -271,6 +271,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
 
     ``stop_after`` ends the run after that many epochs of this process (for tests).
     """
+    t_start = time.time()  # --time_limit counts the datasets' and model's setup too, not only the epochs
     ckpt, origin = None, {}
     if cfg.run.ckpt:
         ckpt = read_checkpoint(cfg.run.ckpt)
@@ -332,14 +333,10 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     tb = TensorBoard(cfg.train.log_dir, enabled=bool(cfg.train.log_dir) and dctx.is_main)
     shuffle_gen = torch.Generator()
     dist_sampler = ddp.train_sampler(train_ds, dctx, cfg.train.seed)
-    if dist_sampler is not None and cfg.train.epoch_samples:
-        raise ConfigError("--epoch_samples is not supported with several processes (torchrun): each process "
-                          "shards the whole split")
     val_loader = make_loader(val_ds, cfg, shuffle=False, device=device, sampler=ddp.eval_sampler(val_ds, dctx))
     print(f"training on {len(train_ds)} samples, validating on {len(val_ds)}; device {device}, "
           f"precision {precision}, input {cfg.data.input_size}px, channels {cfg.data.channels}")
-    done = 0
-    t_start, longest = time.time(), 0.0
+    done, longest = 0, 0.0
     try:
         for epoch in range(start, cfg.train.num_epochs):
             t0 = time.time()
@@ -393,8 +390,8 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             if stop_after is not None and done >= stop_after:
                 break
             longest = max(longest, time.time() - t0)
-            if epoch + 1 < cfg.train.num_epochs and should_stop_for_time(time.time() - t_start, longest,
-                                                                          cfg.train.time_limit):
+            stop = should_stop_for_time(time.time() - t_start, longest, cfg.train.time_limit)
+            if epoch + 1 < cfg.train.num_epochs and ddp.rank0_decides(stop, dctx):
                 print(f"time limit: stopping after epoch {epoch} ({(time.time() - t_start) / 60:.1f} of "
                       f"{cfg.train.time_limit:g} min used, the longest epoch took {longest / 60:.1f} min); "
                       f"resume with --ckpt {path if dctx.is_main else ''}".rstrip())

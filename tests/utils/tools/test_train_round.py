@@ -23,8 +23,7 @@ def round_dir(tmp_path_factory):
     out = root / "r"
     argv = ["--out", str(out), "--init", str(init), "--minutes", "30", "--seed", "41000", "--wide", "6",
             "--wide_physics", "2", "--report", "2", "--val", "2", "--default", str(default), "--workers", "2",
-            "--add", str(own),
-            "--", "--num_epochs", "1", "--batch_size", "2"]
+            "--add", str(own), "--max_epochs", "1", "--", "--batch_size", "2"]
     assert train_round.main(argv) == 0
     return {"out": out, "argv": argv, "default": default, "init": init}
 
@@ -40,30 +39,34 @@ def test_round_generates_fresh_seeds_mixes_and_trains_two_phases(round_dir):
     # train: 4 + 2 + 2 + the added set's 3 + the default's 4; val: the wide set's 2 only (the default's val
     # split is reported)
     assert rec["mix"] == {"train": 15, "val": 2}
-    assert len(rec["train"]) == 2
-    for c, lr in zip(rec["train"], (5e-4, 5e-5)):  # the last --lr given is the one argparse keeps
-        cmd = c["command"]
+    assert [(t["phase"], t["epochs"]) for t in rec["train"]] == [(1, 1), (2, 1)]
+    for t, lr in zip(rec["train"], (5e-4, 5e-5)):  # the last --lr given is the one argparse keeps
+        cmd = t["command"]
         assert float(cmd[len(cmd) - 1 - cmd[::-1].index("--lr") + 1]) == lr
-    # phase 2 starts from phase 1's last checkpoint, not from --init
-    second = rec["train"][1]["command"]
-    assert second[second.index("--ckpt") + 1] == rec["train"][0]["last"]
-    scores = [c["best_score"] for c in rec["train"]]
-    assert rec["best"] == rec["train"][scores.index(max(scores))]["best"]
-    assert read_checkpoint(rec["best"])["best_score"] == max(scores)
+    # phase 1 fine-tunes --init; phase 2 resumes phase 1's last epoch (its optimizer state and epoch count)
+    first, second = (t["command"] for t in rec["train"])
+    assert first[first.index("--ckpt") + 1] == str(round_dir["init"]) and "--finetune" in first
+    assert second[second.index("--ckpt") + 1] == rec["train"][0]["last"] == str(out / "ckpts" / "hg_ckpt_0.pth")
+    assert "--finetune" not in second and rec["train"][1]["last"] == str(out / "ckpts" / "hg_ckpt_1.pth")
+    best = read_checkpoint(rec["best"])
+    assert rec["best"] == str(out / "ckpts" / "best_ckpt" / "model.pth") and best["best_score"] == rec["best_score"]
+    assert [h["epoch"] for h in read_checkpoint(out / "ckpts" / "hg_ckpt_1.pth")["history"]] == [0, 1]
     assert rec["default_val"].startswith(" * Recall(%): ")
 
 
-def test_a_rerun_keeps_complete_sets_and_refuses_other_parameters(round_dir, capsys):
+def test_a_rerun_keeps_complete_sets_and_the_earlier_checkpoints(round_dir, capsys):
     out = round_dir["out"]
-    first = json.loads((out / "round.json").read_text())
+    first = read_checkpoint(out / "ckpts" / "hg_ckpt_1.pth")["model_state_dict"]
     assert train_round.main(round_dir["argv"]) == 0
     printed = capsys.readouterr().out
     assert "wide_proc: complete, kept (6 samples, seed 41000)" in printed and "rep_proc: complete, kept" in printed
-    # the first run's checkpoints are kept aside, and phase 2 goes on from this run's phase 1
-    assert (out / "ckpts_phase1" / "hg_ckpt_0.prev1.pth").is_file()
+    # the first run's folder is kept whole; this run's phase 2 goes on from this run's phase 1
+    assert f"{out / 'ckpts'} held an earlier run's checkpoints: kept as {out / 'ckpts.prev1'}" in printed
+    kept = read_checkpoint(out / "ckpts.prev1" / "hg_ckpt_1.pth")["model_state_dict"]
+    assert all((kept[k] == first[k]).all() for k in first)
     again = json.loads((out / "round.json").read_text())
-    assert again["train"][1]["command"][again["train"][1]["command"].index("--ckpt") + 1] == \
-        str(out / "ckpts_phase1" / "hg_ckpt_0.pth") == first["train"][0]["last"]
+    second = again["train"][1]["command"]
+    assert second[second.index("--ckpt") + 1] == str(out / "ckpts" / "hg_ckpt_0.pth")
     bad = list(round_dir["argv"])
     bad[bad.index("--wide") + 1] = "7"
     assert train_round.main(bad) == 2
@@ -76,15 +79,26 @@ def test_a_rerun_keeps_complete_sets_and_refuses_other_parameters(round_dir, cap
     (["--seed", "900001"], "--seed 900001"),
     (["--minutes", "1"], "--minutes 1 leaves nothing to train after --reserve 1"),
     (["--init", "nowhere.pth"], "--init nowhere.pth: no such checkpoint"),
-    (["--add", "nowhere"], "--add nowhere: no samples"),
+    (["--add", "nowhere"], "no labelled samples in"),
+    (["--val", "0"], "--val must be at least 1"),
+    (["--wide", "10", "--val", "6"], "--wide at least twice --val"),
+    (["--init", "README.md"], "README.md"),  # not a checkpoint: refused before any generation
 ])
 def test_bad_arguments_are_one_line(argv, words, tmp_path, capsys):
     base = {"--out": str(tmp_path / "o"), "--init": str(tiny_checkpoint(tmp_path / "i.pth")), "--minutes": "5",
             "--seed": "41000"}
     base.update(dict(zip(argv[::2], argv[1::2])))
     assert train_round.main([x for kv in base.items() for x in kv]) == 2
+    assert not (tmp_path / "o").exists()  # nothing generated
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and words in err and "\n" not in err
+
+
+def test_flags_the_round_sets_itself_are_refused_after_the_separator(tmp_path, capsys):
+    argv = ["--out", str(tmp_path / "o"), "--init", str(tiny_checkpoint(tmp_path / "i.pth")), "--minutes", "5",
+            "--seed", "41000", "--", "--batch_size", "2", "--ckpt_dir=elsewhere"]
+    assert train_round.main(argv) == 2
+    assert "--ckpt_dir after `--`: the round sets it" in capsys.readouterr().err
 
 
 def test_without_mujoco_the_physics_set_is_left_out_and_said(monkeypatch, tmp_path, capsys):

@@ -95,3 +95,28 @@ def test_two_processes_match_one_and_checkpoints_move_between_them(tmp_path: Pat
     _torchrun(_args(data, ck, epochs=3, ckpt=str(ck / "hg_ckpt_1.pth")))
     c2 = read_checkpoint(ck / "hg_ckpt_2.pth")
     assert c2["epoch"] == 2 and [r["epoch"] for r in c2["history"]] == [0, 1, 2]
+
+
+def _decide(rank: int, init: str, out: str) -> None:
+    import torch.distributed as dist
+
+    from utils.training.distributed import DistContext, rank0_decides
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    try:
+        # each rank's own clock says otherwise: rank 0 would stop, rank 1 would go on
+        got = rank0_decides(rank == 0, DistContext(rank, rank, 2))
+        Path(out, f"rank{rank}").write_text(str(got))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_the_time_limit_decision_is_rank_0s_on_every_process(tmp_path: Path) -> None:
+    import torch.multiprocessing as mp
+
+    from utils.training.distributed import DistContext, rank0_decides
+
+    assert rank0_decides(True, DistContext()) is True and rank0_decides(False, DistContext()) is False  # alone
+    mp.spawn(_decide, args=(f"file://{tmp_path / 'rendezvous'}", str(tmp_path)), nprocs=2, join=True)
+    # without the broadcast rank 1 would train on and wait forever in the next all-reduce
+    assert [(tmp_path / f"rank{r}").read_text() for r in (0, 1)] == ["True", "True"]
