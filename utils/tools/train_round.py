@@ -18,8 +18,10 @@ lent for minutes (a GPU, a faster CPU) spends them training rather than being se
    resumed at 5e-5 (optimizer state and epoch count kept) for the rest, each ended by ``--time_limit``;
    checkpoints in ``DIR/ckpts`` (an earlier run's folder is kept as ``ckpts.prevK``), the best epoch chosen on
    the wide set's validation split;
-4. evaluates the round's best checkpoint on the default dataset's validation split (the report profile;
-   the wide split it was chosen on is not the one reported) and writes ``DIR/round.json``.
+4. compares the round's best epoch with ``CKPT`` itself on that validation split (evaluated before training),
+   says when the round did not improve on it, evaluates the best checkpoint on the default dataset's
+   validation split (the report profile; the wide split it was chosen on is not the one reported) and writes
+   ``DIR/round.json``.
 
 The physics sets need MuJoCo; without it they are left out, and the round says so.
 """
@@ -42,6 +44,7 @@ from data.files.atomic import atomic_write_bytes
 from data.files.errors import DatasetError, UserError
 from data.synthetic.seeds import TRAIN_SEED_LIMIT
 from utils.checkpoint import CheckpointError, read_checkpoint
+from utils.training.train import best_score
 
 ROOT = Path(__file__).resolve().parents[2]
 # the wide recipe of the shipped model's rounds (docs/results.md); the preprocessing and network size come
@@ -95,6 +98,16 @@ def _generate(folder: Path, params, workers: int, log) -> float:
     resume = (folder / ".synthetic" / "run.json").is_file()  # an interrupted round: finish its set
     generate(folder, params, workers=workers, resume=resume, progress=True)
     return time.perf_counter() - t0
+
+
+def _score(line: str | None) -> float:
+    """The validation score of a report line, as training selects on it: the mean of recall and 1-precision
+    (a NaN counting as 0); NaN without a line."""
+    m = re.match(r"^ \* Recall\(%\): *(\S+)\t \* Precision\(%\): *\( *([^,]+),", line or "")
+    if not m:
+        return math.nan
+    r, p1 = (float(v) for v in m.groups())
+    return best_score({"recall": r, "precision1": p1})
 
 
 def _last_checkpoint(ckpts: Path) -> Path:
@@ -240,6 +253,11 @@ def main(argv: list[str] | None = None) -> int:
         sources = [a.out / s["name"] for s in sets] + list(a.add) + [default]
         rec = mix(mixed, sources, val_sources=[a.out / "wide_proc"], force=mixed.exists())
         record["mix"] = {k: rec[k] for k in ("train", "val") if k in rec}
+        # the starting point on the split the round selects on: a round that does not beat it says so
+        out = _run([sys.executable, "main.py", "--train", "False", "--ckpt", a.init, "--data_dir", str(mixed),
+                    "--workers", str(min(a.workers, 8))], log)
+        init_line = (REPORT_LINE.findall(out) or [None])[-1]
+        record["init_val"], record["init_score"] = init_line, _score(init_line)
         left = a.minutes - a.reserve - (time.perf_counter() - t_start) / 60
         if left <= 0:
             raise UserError(f"generation used the whole budget ({(time.perf_counter() - t_start) / 60:.1f} min of "
@@ -278,6 +296,10 @@ def main(argv: list[str] | None = None) -> int:
         best = ckpts / "best_ckpt" / "model.pth"
         record["best"] = str(best)
         record["best_score"] = float(read_checkpoint(best).get("best_score", math.nan))
+        record["improved"] = bool(record["best_score"] > record["init_score"])
+        log(f"validation score (mean of recall and 1-precision on {record['mix']['val']} wide samples): --init "
+            f"{record['init_score']:.3f}, the round's best epoch {record['best_score']:.3f}"
+            + ("" if record["improved"] else ": no better than --init, which stays the one to use"))
         atomic_write_bytes(a.out / "round.json", (json.dumps(record, indent=1) + "\n").encode())  # before the eval
         out = _run([sys.executable, "main.py", "--train", "False", "--ckpt", str(best), "--data_dir", str(default),
                     "--workers", str(min(a.workers, 8))], log)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 
 import pytest
 
@@ -52,6 +53,16 @@ def test_round_generates_fresh_seeds_mixes_and_trains_two_phases(round_dir):
     assert rec["best"] == str(out / "ckpts" / "best_ckpt" / "model.pth") and best["best_score"] == rec["best_score"]
     assert [h["epoch"] for h in read_checkpoint(out / "ckpts" / "hg_ckpt_1.pth")["history"]] == [0, 1]
     assert rec["default_val"].startswith(" * Recall(%): ")
+    # the starting checkpoint on the same validation split, before training, and whether the round beat it
+    assert rec["init_val"].startswith(" * Recall(%): ")
+    assert rec["improved"] == (rec["best_score"] > rec["init_score"])
+
+
+def test_the_score_of_a_report_line_is_the_one_training_selects_on():
+    assert train_round._score(" * Recall(%): 59.715\t * Precision(%):  (67.000, 52.744, 41.497, 30.114)") == \
+        (59.715 + 67.0) / 2
+    assert train_round._score(" * Recall(%): 40.000\t * Precision(%):  (nan, nan, nan, nan)") == 20.0
+    assert math.isnan(train_round._score(None)) and math.isnan(train_round._score("no line"))
 
 
 def test_a_rerun_keeps_complete_sets_and_the_earlier_checkpoints(round_dir, capsys):
