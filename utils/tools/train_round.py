@@ -58,7 +58,8 @@ PHASES = ((5e-4, 0.7), (5e-5, 0.3))
 OWN_FLAGS = ("--ckpt", "--ckpt_dir", "--data_dir", "--finetune", "--time_limit", "--train", "--num_epochs")
 NO_EPOCH_CAP = 100_000
 MIN_LIMIT = 0.001  # minutes: --time_limit 0 means none
-REPORT_LINE = re.compile(r"^ \* Recall\(%\): .*$", re.M)
+# the report's log line; its recall and 1-precision are what training selects on
+REPORT_LINE = re.compile(r"^ \* Recall\(%\): *(\S+)\t \* Precision\(%\): *\( *([^,]+),.*$", re.M)
 
 
 def _sets(a: argparse.Namespace) -> list[dict]:
@@ -80,7 +81,9 @@ def _complete(folder: Path, params) -> bool:
     """True when ``folder`` holds a finished set of exactly ``params``; a set of others, finished or
     interrupted, is refused."""
     want = json.loads(json.dumps(params.to_dict()))
-    meta, partial = folder / "meta.json", folder / ".synthetic" / "run.json"
+    from data.synthetic.generate import STATE_DIR
+
+    meta, partial = folder / "meta.json", folder / STATE_DIR / "run.json"
     old = (json.loads(meta.read_text()).get("params") if meta.is_file()
            else json.loads(partial.read_text()) if partial.is_file() else want)
     if old != want:
@@ -89,13 +92,13 @@ def _complete(folder: Path, params) -> bool:
 
 
 def _generate(folder: Path, params, workers: int, log) -> float:
-    from data.synthetic.generate import generate
+    from data.synthetic.generate import STATE_DIR, generate
 
     if _complete(folder, params):
         log(f"{folder.name}: complete, kept ({params.num} samples, seed {params.seed})")
         return 0.0
     t0 = time.perf_counter()
-    resume = (folder / ".synthetic" / "run.json").is_file()  # an interrupted round: finish its set
+    resume = (folder / STATE_DIR / "run.json").is_file()  # an interrupted round: finish its set
     generate(folder, params, workers=workers, resume=resume, progress=True)
     return time.perf_counter() - t0
 
@@ -103,7 +106,7 @@ def _generate(folder: Path, params, workers: int, log) -> float:
 def _score(line: str | None) -> float:
     """The validation score of a report line, as training selects on it: the mean of recall and 1-precision
     (a NaN counting as 0); NaN without a line."""
-    m = re.match(r"^ \* Recall\(%\): *(\S+)\t \* Precision\(%\): *\( *([^,]+),", line or "")
+    m = REPORT_LINE.match(line or "")
     if not m:
         return math.nan
     r, p1 = (float(v) for v in m.groups())
@@ -144,9 +147,9 @@ def _fresh_folder(folder: Path, log) -> None:
         log(f"{folder} held an earlier run's checkpoints: kept as {aside}")
 
 
-def _epoch_seconds(ckpt: Path, since_epoch: int) -> list[float]:
+def _epoch_seconds(ckpt: dict, since_epoch: int) -> list[float]:
     """Seconds of each epoch from ``since_epoch`` on, from a checkpoint's history."""
-    return [float(h["seconds"]) for h in read_checkpoint(ckpt).get("history", []) if h["epoch"] >= since_epoch]
+    return [float(h["seconds"]) for h in ckpt.get("history", []) if h["epoch"] >= since_epoch]
 
 
 def _run(cmd: list[str], log) -> str:
@@ -162,6 +165,14 @@ def _run(cmd: list[str], log) -> str:
         raise UserError(f"{cmd[1]} exited with {p.returncode}; the round stops here (rerun the same command to "
                         f"continue: complete sets are kept)")
     return "".join(lines)
+
+
+def _evaluate(ckpt: str | Path, data_dir: Path, workers: int, log) -> str | None:
+    """``main.py --train False`` of ``ckpt`` on ``data_dir``'s validation split: its report line (None if none)."""
+    out = _run([sys.executable, "main.py", "--train", "False", "--ckpt", str(ckpt), "--data_dir", str(data_dir),
+                "--workers", str(min(workers, 8))], log)
+    found = [m.group(0) for m in REPORT_LINE.finditer(out)]
+    return found[-1] if found else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -254,9 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         rec = mix(mixed, sources, val_sources=[a.out / "wide_proc"], force=mixed.exists())
         record["mix"] = {k: rec[k] for k in ("train", "val") if k in rec}
         # the starting point on the split the round selects on: a round that does not beat it says so
-        out = _run([sys.executable, "main.py", "--train", "False", "--ckpt", a.init, "--data_dir", str(mixed),
-                    "--workers", str(min(a.workers, 8))], log)
-        init_line = (REPORT_LINE.findall(out) or [None])[-1]
+        init_line = _evaluate(a.init, mixed, a.workers, log)
         record["init_val"], record["init_score"] = init_line, _score(init_line)
         left = a.minutes - a.reserve - (time.perf_counter() - t_start) / 60
         if left <= 0:
@@ -287,12 +296,13 @@ def main(argv: list[str] | None = None) -> int:
             _run(cmd, log)
             last = _last_checkpoint(ckpts)
             wall = time.perf_counter() - t_phase
-            secs = _epoch_seconds(last, first_epoch)
+            last_ckpt = read_checkpoint(last)
+            secs = _epoch_seconds(last_ckpt, first_epoch)
             longest = max([longest, *secs])
             overhead = max(0.0, wall - sum(secs))  # start-up, validation bookkeeping, checkpoint writes
             record["train"].append({"phase": k + 1, "command": cmd[1:], "seconds": round(wall, 1),
                                     "epochs": len(secs), "last": str(last)})
-            start, first_epoch = str(last), int(read_checkpoint(last)["epoch"]) + 1
+            start, first_epoch = str(last), int(last_ckpt["epoch"]) + 1
         best = ckpts / "best_ckpt" / "model.pth"
         record["best"] = str(best)
         record["best_score"] = float(read_checkpoint(best).get("best_score", math.nan))
@@ -301,13 +311,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{record['init_score']:.3f}, the round's best epoch {record['best_score']:.3f}"
             + ("" if record["improved"] else ": no better than --init, which stays the one to use"))
         atomic_write_bytes(a.out / "round.json", (json.dumps(record, indent=1) + "\n").encode())  # before the eval
-        out = _run([sys.executable, "main.py", "--train", "False", "--ckpt", str(best), "--data_dir", str(default),
-                    "--workers", str(min(a.workers, 8))], log)
-        m = REPORT_LINE.findall(out)
-        record["default_val"] = m[-1] if m else None
+        record["default_val"] = _evaluate(best, default, a.workers, log)
         record["seconds"] = round(time.perf_counter() - t_start, 1)
         atomic_write_bytes(a.out / "round.json", (json.dumps(record, indent=1) + "\n").encode())
-        log(f"done: best checkpoint {best}; on the default val split:{m[-1] if m else ' (no report line)'}")
+        log(f"done: best checkpoint {best}; on the default val split:{record['default_val'] or ' (no report line)'}")
     except (UserError, DatasetError, CheckpointError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
