@@ -27,7 +27,7 @@ import numpy as np
 
 from data.files.errors import DatasetError, UserError
 from utils.checkpoint import CheckpointError
-from utils.config import Parser
+from utils.config import Parser, str2bool
 from utils.heatmaps.peaks import MIN_DISTANCE
 from utils.live.frames import CAMERA_TIMEOUT, DEPTH_SCALE, MAX_DT
 from utils.live.inference import (
@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max_corners", type=int, default=MAX_CORNERS, help="at most this many corners per frame")
     ap.add_argument("--min_distance", type=float, default=MIN_DISTANCE,
                     help="min distance between corners, crop pixels")
+    ap.add_argument("--subpixel", type=str2bool, default=True, metavar="BOOL", nargs="?", const=True,
+                    help="refine each corner between the heatmap's grid nodes (False: integer input pixels)")
     ap.add_argument("--window", type=int, default=DEPTH_WINDOW, help="depth median over a (2W+1)-square window")
     ap.add_argument("--intrinsics", default=None,
                     help="fx,fy,cx,cy in full-frame pixels (default: the bag's camera_info, else Xtion "
@@ -297,7 +299,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
         raise UserError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
                          "use --video FILE.mp4 or --frames DIR")
     kw = {"threshold": args.threshold, "max_corners": args.max_corners, "min_distance": args.min_distance,
-          "window": args.window}
+          "subpixel": args.subpixel, "window": args.window}
     det = CornerDetector.from_checkpoint(args.ckpt, backend=args.backend, onnx_path=args.onnx,
                                          precision=args.precision, device=args.device,
                                          compile=args.compile, **kw)

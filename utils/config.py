@@ -99,6 +99,8 @@ class TrainSettings:
 class PeakSettings:
     min_distance: float = opt(MIN_DISTANCE, "minimum distance between two peaks, cropped-frame pixels")
     peak_threshold: float = opt(PEAK_THRESHOLD, "a peak must reach this fraction of the heatmap's maximum")
+    subpixel: bool = opt(True, "place each peak at the vertex of a parabola through its heatmap-grid neighbours "
+                               "(utils/heatmaps/subpixel.py); False: the integer input pixel, as the report")
 
 
 # threshold and f1_px only shape the F1 report line, which checkpoint selection does not use

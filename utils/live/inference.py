@@ -25,6 +25,7 @@ from data.files.errors import DatasetError, UserError
 from data.samples.letterbox import Letterbox
 from data.samples.preprocess import PreprocessSpec, preprocess
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
+from utils.heatmaps.subpixel import refine_peaks
 
 # OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
 XTION_INTRINSICS = (570.3422, 570.3422, 319.5, 239.5)
@@ -247,11 +248,12 @@ class CornerDetector:
     """Frame -> ranked corners. ``net`` is the test seam: any (B,C,S,S) -> (B,1,S,S) callable."""
 
     def __init__(self, spec: InputSpec, net: Network, *, threshold: float = DEFAULT_THRESHOLD,
-                 max_corners: int = MAX_CORNERS, min_distance: float = MIN_DISTANCE,
+                 max_corners: int = MAX_CORNERS, min_distance: float = MIN_DISTANCE, subpixel: bool = True,
                  intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = DEPTH_WINDOW,
                  device: torch.device | None = None, name: str = "model"):
         self.spec, self.net = spec, net
         self.threshold, self.max_corners, self.min_distance = float(threshold), int(max_corners), float(min_distance)
+        self.subpixel = bool(subpixel)
         self.intrinsics = tuple(float(v) for v in intrinsics)
         self.window = int(window)
         self.device = device or torch.device("cpu")
@@ -289,7 +291,8 @@ class CornerDetector:
         """Ranked peaks reaching ``threshold`` (max-pool NMS on the tensor), in the input frame.
 
         With ``shape`` (the cropped image's rows and columns), peaks on the letterbox padding are
-        dropped before the best ``max_corners`` are taken: the padding is no part of the crop.
+        dropped before the best ``max_corners`` are taken: the padding is no part of the crop. With
+        ``subpixel`` the positions are refined between the heatmap's grid nodes (float, else int).
         """
         none = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.float32)
         top = float(heat.max())
@@ -300,7 +303,14 @@ class CornerDetector:
         if shape is not None:
             keep = on_image(pk, geom, shape)
             pk, vals = pk[keep], vals[keep]
-        return pk[:self.max_corners], vals[:self.max_corners]
+        pk, vals = pk[:self.max_corners], vals[:self.max_corners]
+        if self.subpixel:
+            pk = refine_peaks(heat.reshape(heat.shape[-2:]).cpu().numpy(), pk)
+            if shape is not None:  # a refined peak stays on the image part, as its integer pixel was
+                lo = np.array([geom.off_row, geom.off_col], dtype=np.float64)
+                hi = lo + np.array([round(shape[0] * geom.scale), round(shape[1] * geom.scale)]) - 1
+                pk = np.clip(pk, lo, hi)
+        return pk, vals
 
     def corners_from_peaks(self, pk: np.ndarray, vals: np.ndarray, prep: Prepared) -> list[Corner]:
         """Crop/frame coordinates, window-median depth and 3-D point of each input-frame peak.

@@ -349,13 +349,14 @@ def checkpoint_warnings(path: str, ckpt: dict, held_out: Row | None = None) -> l
 
 
 def load_column(label: str, path: str, device: str, precision: str, batch_size: int,
-                held_out: Row | None = None) -> Column:
+                held_out: Row | None = None, subpixel: bool = True) -> Column:
     from utils.checkpoint import read_checkpoint
     from utils.config import Config
     from utils.training.evaluate import load_evaluator
 
     ckpt = read_checkpoint(path)  # a clear CheckpointError for a missing or broken file
-    cfg = Config.of(train=False, ckpt=path, device=device, precision=precision, batch_size=batch_size, workers=0)
+    cfg = Config.of(train=False, ckpt=path, device=device, precision=precision, batch_size=batch_size, workers=0,
+                    subpixel=subpixel)
     col = Column(label, path, load_evaluator(cfg, set()), checkpoint_warnings(path, ckpt, held_out))
     return col
 
@@ -419,7 +420,11 @@ def run(args: argparse.Namespace) -> dict:
     for p in args.ckpt + [c for c, _ in loo_specs]:
         if not Path(p).is_file():
             raise BenchmarkError(f"{p}: checkpoint not found")
-    columns = [load_column(lab, p, args.device, args.precision, args.batch_size) for lab, p in zip(labels, args.ckpt)]
+    unknown = sorted(set(args.integer) - set(labels))
+    if unknown:
+        raise BenchmarkError(f"--integer {unknown[0]!r}: not one of the labels ({', '.join(labels)})")
+    columns = [load_column(lab, p, args.device, args.precision, args.batch_size, subpixel=lab not in args.integer)
+               for lab, p in zip(labels, args.ckpt)]
     loo_cols = [load_column(f"{loo_column} (leave-one-out)", c, args.device, args.precision, args.batch_size, row)
                 for c, row in loo_specs]
     warnings = [w for c in columns + loo_cols for w in c.warnings]
@@ -485,7 +490,8 @@ def run(args: argparse.Namespace) -> dict:
                   "rule": "training sets use seeds < 100000; row k of the benchmark uses 900000 + k"},
         "targets": TARGETS,
         "checkpoints": [{"label": c.label, "path": c.path, "device": str(c.evaluator.device),
-                         "precision": c.evaluator.precision, "data_config": c.evaluator.cfg.data_config()}
+                         "precision": c.evaluator.precision, "data_config": c.evaluator.cfg.data_config(),
+                         "peaks": "sub-pixel" if c.evaluator.ev.subpixel else "integer"}
                         for c in columns],
         "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column} for ckpt, row in loo_specs],
         "rows": out_rows, "summary": summary, "warnings": warnings,
@@ -547,7 +553,8 @@ def markdown(report: dict) -> str:
                                                        for lab in labels) + " |")
     ckpts = "\n".join(f"- `{c['label']}`: `{c['path']}` ({c['device']}, {c['precision']}; input "
                       f"{c['data_config']['input_size']}, channels {c['data_config']['channels']}, depth_norm "
-                      f"{c['data_config']['depth_norm']})" for c in report["checkpoints"])
+                      f"{c['data_config']['depth_norm']}; {c.get('peaks', 'sub-pixel')} peaks)"
+                      for c in report["checkpoints"])
     loo = "".join(f"\n- leave-one-out: `{x['ckpt']}` on the row {x['row']}, in the column `{x['column']}`"
                   for x in report["loo"])
     quick = " **--quick: a subset of the rows on tiny sets; not a measurement.**" if report["quick"] else ""
@@ -670,6 +677,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--loo", action="append", default=[], metavar="CKPT:FACTOR=VALUE",
                     help="leave-one-out row: CKPT (trained without FACTOR=VALUE) on that value's row, "
                          "e.g. loo.pth:sensor=time_of_flight or loo.pth:height=1.4-2.0")
+    ap.add_argument("--integer", action="append", default=[], metavar="LABEL",
+                    help="the column of this label reads integer peaks (the report's; --subpixel False) instead of "
+                         "sub-pixel ones: the same checkpoint twice, with and without, shows what refinement gives")
     ap.add_argument("--loo_column", default="", help="the column the leave-one-out rows count for (default: the first)")
     ap.add_argument("--num", type=int, default=0, help=f"samples per generated row (default {DEFAULT_NUM}; "
                                                       f"--quick: {QUICK_NUM})")

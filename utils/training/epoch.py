@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from data.samples.letterbox import Letterbox
 from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD, find_peaks_torch
+from utils.heatmaps.subpixel import refine_peaks
 from utils.metrics.report import MATCH_PX, ImageScore, score_image, summarize
 from utils.runtime import autocast
 
@@ -21,6 +22,7 @@ class EvalSettings:
     min_distance: float = MIN_DISTANCE
     peak_threshold: float = PEAK_THRESHOLD
     match_px: float = MATCH_PX
+    subpixel: bool = True
 
 
 def heatmap_loss(outputs: list[torch.Tensor], target: torch.Tensor, stack_loss: str = "all") -> torch.Tensor:
@@ -33,15 +35,19 @@ def peaks_in_image_frame(heatmaps: torch.Tensor, geoms: torch.Tensor, ev: EvalSe
                          ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Ranked peaks of a batch of last-stack heatmaps, in cropped-frame pixels.
 
-    ``min_distance`` is given in cropped-frame pixels and scaled to the input here.
+    ``min_distance`` is given in cropped-frame pixels and scaled to the input here; with ``subpixel``
+    each peak is refined between the heatmap's grid nodes (:func:`refine_peaks`) before mapping back.
     """
     geo = [Letterbox.from_array(g.tolist()) for g in geoms]
     out: list = [None] * len(geo)
     scales = sorted({g.scale for g in geo})
+    host = heatmaps.detach().float().cpu() if ev.subpixel else None  # one transfer for the batch
     for s in scales:
         idx = [i for i, g in enumerate(geo) if g.scale == s]
         found = find_peaks_torch(heatmaps[idx], ev.min_distance * s, ev.peak_threshold)
         for i, (pk, val) in zip(idx, found):
+            if ev.subpixel:
+                pk = refine_peaks(host[i].reshape(host.shape[-2:]).numpy(), pk)
             out[i] = (geo[i].to_image(pk), val)
     return out
 

@@ -88,7 +88,7 @@ def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
     return Evaluator(cfg, model, device, precision, mem, EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold,
-                                                                      cfg.eval.match_px))
+                                                                      cfg.eval.match_px, cfg.peaks.subpixel))
 
 
 def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:

@@ -116,3 +116,41 @@ def test_scaled_input_borders_and_padding(size):
         r = round(c.crop_rc[0])  # the window, rows r-2..r+2, clamped to the crop's rows
         rows = np.arange(max(r - 2, 0), min(r + 3, H))
         assert c.depth_m == pytest.approx(float(np.median(1.0 + 0.001 * (OFF[0] + rows))), abs=1e-4)
+
+
+def _grid_gaussian(centre: tuple[float, float], size: int) -> np.ndarray:
+    """A peak as the network draws it: a gaussian on its stride-4 grid, upsampled bilinearly to the input."""
+    import torch.nn.functional as F
+
+    from utils.heatmaps.subpixel import GRID_STRIDE
+
+    node = np.arange(size // GRID_STRIDE) * GRID_STRIDE + (GRID_STRIDE - 1) / 2.0
+    yy, xx = np.meshgrid(node, node, indexing="ij")
+    s = 1.3 * GRID_STRIDE
+    coarse = np.exp(-((yy - centre[0]) ** 2 + (xx - centre[1]) ** 2) / (2 * s * s)).astype(np.float32)
+    return F.interpolate(torch.from_numpy(coarse)[None, None], size=(size, size), mode="bilinear",
+                         align_corners=False)[0, 0].numpy()
+
+
+@pytest.mark.parametrize("subpixel", [True, False])
+def test_live_corners_are_refined_between_grid_nodes(subpixel):
+    geom = letterbox_geometry((H, W), 256)
+    centre = (111.5, 119.5)  # on the image (input rows 49..205), midway between the grid's nodes (4i + 1.5)
+    det = _detector(_grid_gaussian(centre, 256), 256, subpixel=subpixel)
+    corners = det.detect(_row_ramp()).corners
+    assert len(corners) == 1
+    want = geom.to_image(np.array([centre]))[0]
+    err = float(np.linalg.norm(np.subtract(corners[0].crop_rc, want)))
+    # one input pixel is 1.93 crop pixels: the integer peak is off by about two input pixels per axis
+    assert err < 1.2 if subpixel else err > 3.0
+
+
+def test_a_refined_peak_on_the_first_image_row_stays_a_corner():
+    # the padding row above holds most of the peak's mass: the vertex lies above the image, clamped to its first row
+    geom = letterbox_geometry((H, W), 256)
+    top = geom.off_row
+    heat = np.zeros((256, 256), np.float32)
+    heat[top, 100], heat[top - 4, 100], heat[top + 4, 100] = 1.0, 0.9, 0.1
+    corners = _detector(heat, 256).detect(_row_ramp()).corners
+    assert len(corners) == 1
+    assert corners[0].crop_rc == pytest.approx(tuple(geom.to_image(np.array([[top, 100]]))[0]))

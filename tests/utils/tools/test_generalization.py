@@ -166,10 +166,14 @@ def test_benchmark_metrics_equal_main_evaluation(tmp_path, tiny_dataset):
     ck = tiny_ckpt(tmp_path / "a.pth", 1)
     from utils.training.evaluate import run_evaluation
 
-    ref = run_evaluation(Config.of(train=False, ckpt=str(ck), data_dir=str(data)), set(), show_progress=False)["val"]
-    got = gb.evaluate_folder(gb.load_column("a", str(ck), "auto", "auto", 1), data / "val_dataset")
-    for k in ("recall", "precision1", "precision2", "precision3", "precision4", "images", "loss"):
-        assert got[k] == ref[k] or (math.isnan(got[k]) and math.isnan(ref[k])), k
+    for subpixel in (True, False):  # a column's peaks are main.py's with the same --subpixel
+        cfg = Config.of(train=False, ckpt=str(ck), data_dir=str(data), subpixel=subpixel)
+        ref = run_evaluation(cfg, set(), show_progress=False)["val"]
+        col = gb.load_column("a", str(ck), "auto", "auto", 1, subpixel=subpixel)
+        assert col.evaluator.ev.subpixel is subpixel
+        got = gb.evaluate_folder(col, data / "val_dataset")
+        for k in ("recall", "precision1", "precision2", "precision3", "precision4", "images", "loss"):
+            assert got[k] == ref[k] or (math.isnan(got[k]) and math.isnan(ref[k])), k
 
 
 def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dataset):
@@ -183,7 +187,8 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     out, cache = tmp_path / "results", tmp_path / "cache"
     args = ["--ckpt", str(a), "--ckpt", str(b), "--label", "old", "--label", "new", "--quick", "--cache", str(cache),
             "--data_dir", str(default), "--real", str(real), "--real", str(flat),
-            "--loo", f"{loo}:tilt=25-40", "--loo_column", "new", "--out", str(out), "--no_progress"]
+            "--loo", f"{loo}:tilt=25-40", "--loo_column", "new", "--out", str(out), "--no_progress",
+            "--integer", "old"]
     assert gb.main(args) == 0
     printed = capsys.readouterr().out
     md = (out / "generalization.md").read_text()
@@ -193,6 +198,8 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     assert "| row | seed | images | corners | old: recall / 1-prec (%) | new: recall / 1-prec (%) |" in md
     assert md.split("| row |")[1].split("\n\n")[0] in printed  # the table is printed
     assert [c["label"] for c in rep["checkpoints"]] == ["old", "new"]
+    assert [c["peaks"] for c in rep["checkpoints"]] == ["integer", "sub-pixel"]
+    assert "depth_norm height; integer peaks)" in md and "depth_norm height; sub-pixel peaks)" in md
     kinds = [r["kind"] for r in rep["rows"]]
     assert kinds == ["generated"] * len(gb.QUICK_ROWS) + ["reference"] * 3 + ["loo"]
     for r in rep["rows"]:
@@ -247,6 +254,8 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
     msg = _error(["--ckpt", str(ck), "--loo", f"{ck}:sensor=lidar", *base], capsys)
     assert "time_of_flight" in msg
     assert "label" in _error(["--ckpt", str(ck), "--label", "a", "--label", "b", *base], capsys)
+    assert "--integer 'b': not one of the labels (a)" in _error(["--ckpt", str(ck), "--label", "a", "--integer", "b",
+                                                                  *base], capsys)
     assert "folder not found" in _error(["--ckpt", str(ck), "--real", str(tmp_path / "none"), *base], capsys)
     trunc = tmp_path / "trunc.pth"
     trunc.write_bytes(ck.read_bytes()[:3000])
