@@ -1,19 +1,21 @@
 """Sub-pixel peak positions: a parabola through each peak and its neighbours on the heatmap's grid. Pure.
 
 The hourglass predicts its heatmap on a grid of :data:`GRID_STRIDE` input pixels and upsamples it
-bilinearly to the input (models/hourglass.py). A bilinear surface peaks at a grid node, so an integer
-peak is quantised to that grid: 4 input pixels are 7.7 cropped-frame pixels at input 256, nearly the
-whole 8 px match radius. Fitting a parabola along each axis through the values one grid step either
-side recovers the maximum between nodes, as the pose-estimation hourglasses shift their peaks
-(Newell et al. 2016 move a quarter pixel towards the higher neighbour; the parabola is the exact
-version for a smooth peak).
+bilinearly to the input (models/hourglass.py). A bilinear surface peaks next to a grid node, so an integer
+peak is tied to that grid: its nodes are 7.7 cropped-frame pixels apart at input 256, and an integer peak
+is off by up to 2 input pixels (3.9 crop pixels) per axis, half the 8 px match radius. Fitting a
+parabola along each axis through the values one grid step either side recovers the maximum between
+nodes, as the pose-estimation hourglasses shift their peaks (Newell et al. 2016 move a quarter pixel
+towards the higher neighbour; the parabola is the exact version for a smooth peak).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-GRID_STRIDE = 4  # input pixels per heatmap grid cell: the hourglass stem's stride-2 convolution and max-pool
+# input pixels per heatmap grid cell: the hourglass stem's stride-2 convolution and max-pool (at 495 the grid
+# has 124 cells, 3.99 px each: the step's error is far below the parabola's own)
+GRID_STRIDE = 4
 
 
 def refine_peaks(heatmap: np.ndarray, peaks: np.ndarray, step: int = GRID_STRIDE) -> np.ndarray:

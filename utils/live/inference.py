@@ -294,7 +294,7 @@ class CornerDetector:
         dropped before the best ``max_corners`` are taken: the padding is no part of the crop. With
         ``subpixel`` the positions are refined between the heatmap's grid nodes (float, else int).
         """
-        none = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.float32)
+        none = np.zeros((0, 2), dtype=np.float64 if self.subpixel else np.int64), np.zeros(0, dtype=np.float32)
         top = float(heat.max())
         if not math.isfinite(top) or top < self.threshold or top <= 0:
             return none

@@ -425,7 +425,8 @@ def run(args: argparse.Namespace) -> dict:
         raise BenchmarkError(f"--integer {unknown[0]!r}: not one of the labels ({', '.join(labels)})")
     columns = [load_column(lab, p, args.device, args.precision, args.batch_size, subpixel=lab not in args.integer)
                for lab, p in zip(labels, args.ckpt)]
-    loo_cols = [load_column(f"{loo_column} (leave-one-out)", c, args.device, args.precision, args.batch_size, row)
+    loo_cols = [load_column(f"{loo_column} (leave-one-out)", c, args.device, args.precision, args.batch_size, row,
+                            subpixel=loo_column not in args.integer)  # read as the column it counts for
                 for c, row in loo_specs]
     warnings = [w for c in columns + loo_cols for w in c.warnings]
     for w in warnings:
@@ -493,7 +494,9 @@ def run(args: argparse.Namespace) -> dict:
                          "precision": c.evaluator.precision, "data_config": c.evaluator.cfg.data_config(),
                          "peaks": "sub-pixel" if c.evaluator.ev.subpixel else "integer"}
                         for c in columns],
-        "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column} for ckpt, row in loo_specs],
+        "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column,
+                 "peaks": "sub-pixel" if col.evaluator.ev.subpixel else "integer"}
+                for (ckpt, row), col in zip(loo_specs, loo_cols)],
         "rows": out_rows, "summary": summary, "warnings": warnings,
     }
 
@@ -553,7 +556,7 @@ def markdown(report: dict) -> str:
                                                        for lab in labels) + " |")
     ckpts = "\n".join(f"- `{c['label']}`: `{c['path']}` ({c['device']}, {c['precision']}; input "
                       f"{c['data_config']['input_size']}, channels {c['data_config']['channels']}, depth_norm "
-                      f"{c['data_config']['depth_norm']}; {c.get('peaks', 'sub-pixel')} peaks)"
+                      f"{c['data_config']['depth_norm']}; {c.get('peaks', 'integer')} peaks)"
                       for c in report["checkpoints"])
     loo = "".join(f"\n- leave-one-out: `{x['ckpt']}` on the row {x['row']}, in the column `{x['column']}`"
                   for x in report["loo"])

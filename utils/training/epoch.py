@@ -36,7 +36,9 @@ def peaks_in_image_frame(heatmaps: torch.Tensor, geoms: torch.Tensor, ev: EvalSe
     """Ranked peaks of a batch of last-stack heatmaps, in cropped-frame pixels.
 
     ``min_distance`` is given in cropped-frame pixels and scaled to the input here; with ``subpixel``
-    each peak is refined between the heatmap's grid nodes (:func:`refine_peaks`) before mapping back.
+    each peak is refined between the heatmap's grid nodes (:func:`refine_peaks`) before mapping back. Peaks on
+    the letterbox padding count, as in the report's evaluation, so a refined peak is not clamped to the image
+    (the live detector, which drops them, clamps).
     """
     geo = [Letterbox.from_array(g.tolist()) for g in geoms]
     out: list = [None] * len(geo)

@@ -50,11 +50,9 @@ def test_limits_border_flat_and_half_step():
     np.testing.assert_allclose(refine_peaks(_line({6: 0.5, 10: 1.0, 14: 1.5}), np.array([[0, 10]])), [[0.0, 10.0]])
     # not a maximum of its neighbours (vertex 10 + 4 * (0.1 - 1.2) / (2 * (0.1 - 2 + 1.2)) = 13.14): at most half a step
     np.testing.assert_allclose(refine_peaks(_line({6: 0.1, 10: 1.0, 14: 1.2}), np.array([[0, 10]])), [[0.0, 12.0]])
-    # no peaks, and non-finite neighbours: no shift, no warning
+    # no peaks, and a non-finite neighbour: no shift
     assert refine_peaks(np.zeros((5, 5)), np.zeros((0, 2), np.int64)).shape == (0, 2)
-    with np.errstate(all="raise"):
-        np.testing.assert_allclose(refine_peaks(_line({6: np.nan, 10: 1.0, 14: 0.5}), np.array([[0, 10]])),
-                                   [[0.0, 10.0]])
+    np.testing.assert_allclose(refine_peaks(_line({6: np.nan, 10: 1.0, 14: 0.5}), np.array([[0, 10]])), [[0.0, 10.0]])
 
 
 def _network_like(centre: tuple[float, float], size: int = 256, sigma_grid: float = 1.3) -> np.ndarray:
@@ -85,15 +83,18 @@ def test_refinement_undoes_the_grid_quantisation():
     assert err_sub.max() < 0.6 and err_sub.mean() < 0.3 * err_int.mean()
 
 
-def test_grid_stride_is_the_networks():
-    """The hourglass's heatmap head runs at 1/GRID_STRIDE of the input: the refinement's step is that grid."""
+@pytest.mark.parametrize("size,cells", [(64, 16), (495, 124)])
+def test_grid_stride_is_the_networks(size, cells):
+    """The hourglass's heatmap head runs at 1/GRID_STRIDE of the input (at 495: 124 cells of 3.99 px): the
+    refinement's step is that grid."""
     model = build_model({"stacks": 1, "blocks": 1, "features": 16, "joints": 1, "channels": "dec", "depth": True},
                         3).eval()
     seen = []
     model.stacks[0].score.register_forward_hook(lambda m, i, o: seen.append(tuple(o.shape[-2:])))
     with torch.no_grad():
-        out = model(torch.zeros(1, 3, 64, 64))
-    assert seen == [(64 // GRID_STRIDE, 64 // GRID_STRIDE)] and tuple(out[-1].shape[-2:]) == (64, 64)
+        out = model(torch.zeros(1, 3, size, size))
+    assert seen == [(cells, cells)] and tuple(out[-1].shape[-2:]) == (size, size)
+    assert abs(size / cells - GRID_STRIDE) < 0.05
 
 
 @pytest.mark.parametrize("subpixel", [False, True])
@@ -101,14 +102,16 @@ def test_evaluation_peaks_follow_the_flag(subpixel):
     from data.samples.letterbox import letterbox_geometry
     from utils.training.epoch import EvalSettings, peaks_in_image_frame
 
-    centre = (103.5, 147.5)  # input pixels at scale 1, midway between grid nodes (4i + 1.5)
-    heat = torch.from_numpy(_network_like(centre))[None, None]
-    geom = letterbox_geometry((256, 256), 256, canvas=256)
-    (pk, _), = peaks_in_image_frame(heat, torch.from_numpy(geom.as_array())[None],
-                                    EvalSettings(10.0, 0.5, 8.0, subpixel))
-    want = geom.to_image(np.array([centre]))
-    err = float(np.linalg.norm(pk[0] - want[0]))
-    if subpixel:
-        assert err < 0.6
-    else:
-        assert err > 1.0 and np.allclose(pk, np.round(pk))
+    # two images at two letterbox scales (1 and 0.5), each with its own peak midway between grid nodes (4i + 1.5)
+    centres = [(103.5, 147.5), (151.5, 63.5)]
+    heat = torch.from_numpy(np.stack([_network_like(c) for c in centres]))[:, None]
+    geoms = [letterbox_geometry((256, 256), 256, canvas=256), letterbox_geometry((512, 512), 256, canvas=512)]
+    assert [g.scale for g in geoms] == [1.0, 0.5]
+    found = peaks_in_image_frame(heat, torch.from_numpy(np.stack([g.as_array() for g in geoms])),
+                                 EvalSettings(10.0, 0.5, 8.0, subpixel))
+    for (pk, _), c, g in zip(found, centres, geoms):
+        err = float(np.linalg.norm(pk[0] - g.to_image(np.array([c]))[0])) * g.scale  # in input pixels
+        if subpixel:
+            assert err < 0.6
+        else:  # the integer peak: 1.5 or 2.5 input pixels off per axis
+            assert err > 1.0

@@ -145,12 +145,15 @@ def test_live_corners_are_refined_between_grid_nodes(subpixel):
     assert err < 1.2 if subpixel else err > 3.0
 
 
-def test_a_refined_peak_on_the_first_image_row_stays_a_corner():
-    # the padding row above holds most of the peak's mass: the vertex lies above the image, clamped to its first row
+def test_refined_peaks_on_the_first_and_last_image_rows_stay_corners():
+    # the padding row beyond holds most of each peak's mass: the vertex lies off the image, clamped to its edge row
     geom = letterbox_geometry((H, W), 256)
-    top = geom.off_row
+    top, bottom = geom.off_row, geom.off_row + round(H * geom.scale) - 1
     heat = np.zeros((256, 256), np.float32)
     heat[top, 100], heat[top - 4, 100], heat[top + 4, 100] = 1.0, 0.9, 0.1
+    heat[bottom, 180], heat[bottom + 4, 180], heat[bottom - 4, 180] = 0.95, 0.85, 0.1
     corners = _detector(heat, 256).detect(_row_ramp()).corners
-    assert len(corners) == 1
-    assert corners[0].crop_rc == pytest.approx(tuple(geom.to_image(np.array([[top, 100]]))[0]))
+    assert len(corners) == 2
+    want = geom.to_image(np.array([[top, 100], [bottom, 180]]))
+    for c, w in zip(corners, want):
+        assert c.crop_rc == pytest.approx(tuple(w))

@@ -199,6 +199,7 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     assert md.split("| row |")[1].split("\n\n")[0] in printed  # the table is printed
     assert [c["label"] for c in rep["checkpoints"]] == ["old", "new"]
     assert [c["peaks"] for c in rep["checkpoints"]] == ["integer", "sub-pixel"]
+    assert [x["peaks"] for x in rep["loo"]] == ["sub-pixel"]  # read as its column, "new", is
     assert "depth_norm height; integer peaks)" in md and "depth_norm height; sub-pixel peaks)" in md
     kinds = [r["kind"] for r in rep["rows"]]
     assert kinds == ["generated"] * len(gb.QUICK_ROWS) + ["reference"] * 3 + ["loo"]
