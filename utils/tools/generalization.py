@@ -30,6 +30,7 @@ import numpy as np
 
 from data.files.errors import UserError
 from data.synthetic.seeds import BENCHMARK_SEED_BASE, TRAIN_SEED_LIMIT, benchmark_seed, is_benchmark_seed
+from utils.metrics.bootstrap import median_change
 
 ROOT = Path(__file__).resolve().parents[2]
 ROW_FILE = "benchmark_row.json"  # in each cached row's folder: the parameters it was generated with
@@ -375,7 +376,9 @@ def evaluate_folder(col: Column, folder: Path, max_samples: int = 0, names: list
     res = ev.run(ds, show_progress=False, desc=col.label)
     s = res.summary
     corners = int(sum(np.isfinite(np.asarray(c, float)).all(axis=1).sum() for c in res.corners))
-    out = {"recall": s["recall"], "images": s["images"], "corners": corners, "loss": s["loss"]}
+    out = {"recall": s["recall"], "images": s["images"], "corners": corners, "loss": s["loss"],
+           # each image's recall (percent; NaN: no visible corner), for the paired bootstrap of a change
+           "image_recall": [100.0 * r if (r := sc.recall) is not None else float("nan") for sc in res.scores]}
     out.update({f"precision{n}": s[f"precision{n}"] for n in range(1, 5)})
     return out
 
@@ -482,6 +485,12 @@ def run(args: argparse.Namespace) -> dict:
         loo = [(r["title"], r["results"][c.label]["recall"], r["results"][c.label]["precision1"])
                for r in out_rows if r["kind"] == "loo" and c.label in r["results"]]
         summary[c.label] = column_summary(counted, loo)
+    gen = [r for r in out_rows if r["kind"] == "generated"]
+    for c in columns[1:]:  # each later column against the first, on the same images
+        summary[c.label]["median_recall_change"] = {
+            "against": columns[0].label,
+            **median_change([r["results"][columns[0].label]["image_recall"] for r in gen],
+                            [r["results"][c.label]["image_recall"] for r in gen])}
     return {
         "benchmark": "utils.tools.generalization",
         "date": datetime.date.today().isoformat(),
@@ -549,6 +558,13 @@ def markdown(report: dict) -> str:
             "| median 1-precision (%) | " + " | ".join(_pct(s[lab]["median_precision1"]) for lab in labels) + " |",
             "| worst row (recall %) | " + " | ".join(f"{s[lab]['worst_row']} ({_pct(s[lab]['worst_recall'])})"
                                                     for lab in labels) + " |"]
+    if len(labels) > 1:
+        def change(lab: str) -> str:
+            m = s[lab].get("median_recall_change")
+            return "-" if m is None else f"{m['change']:+.1f} ({m['low']:+.1f} to {m['high']:+.1f})"
+
+        summ.append(f"| median recall change vs `{labels[0]}` (points; 95% interval, paired bootstrap over each row's "
+                    "images) | " + " | ".join(change(lab) for lab in labels) + " |")
     names = {"median_recall": "median recall >= 75%", "median_precision1": "median 1-precision >= 90%",
              "worst_recall": "worst recall >= 65%"}
     for k, name in names.items():

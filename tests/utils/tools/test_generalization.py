@@ -224,10 +224,20 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
                for r in rep["rows"] if r["kind"] == "generated"]
         extra = [(lr["title"], lr["results"]["new"]["recall"], lr["results"]["new"]["precision1"])] * (lab == "new")
         want = json.loads(json.dumps(gb.column_summary(gen, extra)))
-        assert json.dumps(rep["summary"][lab], sort_keys=True) == json.dumps(want, sort_keys=True)
+        got = {k: v for k, v in rep["summary"][lab].items() if k != "median_recall_change"}
+        assert json.dumps(got, sort_keys=True) == json.dumps(want, sort_keys=True)
     assert "leave-one-out tilt=25-40 (loo_tilt.pth)" in md
     met = ["MET" if rep["summary"][lab]["targets"]["worst_recall"]["met"] else "MISSED" for lab in ("old", "new")]
     assert f"| target: worst recall >= 65% | {met[0]} | {met[1]} |" in md
+    # the later column's median change against the first, with its bootstrap interval, on the generated rows
+    mc = rep["summary"]["new"]["median_recall_change"]
+    assert "median_recall_change" not in rep["summary"]["old"] and mc["against"] == "old"
+    med = {lab: rep["summary"][lab]["median_recall"] for lab in ("old", "new")}
+    assert mc["change"] == pytest.approx(med["new"] - med["old"])
+    gen_rows = [r for r in rep["rows"] if r["kind"] == "generated"]
+    assert all(len(r["results"][lab]["image_recall"]) == r["images"] for r in gen_rows for lab in ("old", "new"))
+    assert f"| median recall change vs `old` (points; 95% interval, paired bootstrap over each row's images) | - | " \
+           f"{mc['change']:+.1f} ({mc['low']:+.1f} to {mc['high']:+.1f}) |" in md
     # a second run generates nothing
     assert gb.main(args) == 0
     assert json.loads((out / "generalization.json").read_text())["rows_generated_now"] == 0
