@@ -118,12 +118,17 @@ def window_median_depth(depth_m: np.ndarray, rc: Sequence[float], radius: int = 
     return float(np.median(vals)) if vals.size else None
 
 
+def image_box(geom: Letterbox, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """First and last input-frame (row, col) of the image part of the letterboxed input, as letterbox() places it."""
+    first = np.array([geom.off_row, geom.off_col], dtype=np.float64)
+    return first, first + np.array([round(shape[0] * geom.scale), round(shape[1] * geom.scale)]) - 1
+
+
 def on_image(pk: np.ndarray, geom: Letterbox, shape: tuple[int, int]) -> np.ndarray:
     """Flags of the input-frame peaks that lie on the image part of the letterboxed input, not its padding."""
     pk = np.asarray(pk).reshape(-1, 2)
-    nh, nw = int(round(shape[0] * geom.scale)), int(round(shape[1] * geom.scale))  # as letterbox() places it
-    return ((pk[:, 0] >= geom.off_row) & (pk[:, 0] < geom.off_row + nh)
-            & (pk[:, 1] >= geom.off_col) & (pk[:, 1] < geom.off_col + nw))
+    first, last = image_box(geom, shape)
+    return ((pk >= first) & (pk < last + 1)).all(axis=1)
 
 
 def backproject(frame_rc: Sequence[float], z: float, intrinsics: Sequence[float]) -> tuple[float, float, float]:
@@ -307,9 +312,7 @@ class CornerDetector:
         if self.subpixel:
             pk = refine_peaks(heat.reshape(heat.shape[-2:]).cpu().numpy(), pk)
             if shape is not None:  # a refined peak stays on the image part, as its integer pixel was
-                lo = np.array([geom.off_row, geom.off_col], dtype=np.float64)
-                hi = lo + np.array([round(shape[0] * geom.scale), round(shape[1] * geom.scale)]) - 1
-                pk = np.clip(pk, lo, hi)
+                pk = np.clip(pk, *image_box(geom, shape))
         return pk, vals
 
     def corners_from_peaks(self, pk: np.ndarray, vals: np.ndarray, prep: Prepared) -> list[Corner]:

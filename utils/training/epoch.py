@@ -24,6 +24,11 @@ class EvalSettings:
     match_px: float = MATCH_PX
     subpixel: bool = True
 
+    @classmethod
+    def of(cls, cfg) -> EvalSettings:
+        """From a run's configuration (``utils.config.Config``): its peak settings and match radius."""
+        return cls(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px, cfg.peaks.subpixel)
+
 
 def heatmap_loss(outputs: list[torch.Tensor], target: torch.Tensor, stack_loss: str = "all") -> torch.Tensor:
     """MSE of each stack's heatmap against the target, summed over stacks (or the last only)."""

@@ -87,8 +87,7 @@ def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
         print(note, file=sys.stderr)
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
-    return Evaluator(cfg, model, device, precision, mem, EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold,
-                                                                      cfg.eval.match_px, cfg.peaks.subpixel))
+    return Evaluator(cfg, model, device, precision, mem, EvalSettings.of(cfg))
 
 
 def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:

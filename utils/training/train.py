@@ -324,7 +324,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
                       f"(give a larger --num_epochs to continue)")
         else:
             print(f"fine-tuning from the weights of {cfg.run.ckpt} with a fresh optimizer")
-    ev = EvalSettings(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px, cfg.peaks.subpixel)
+    ev = EvalSettings.of(cfg)
     # `net` trains (DDP when several processes); `model` is the bare module that is saved and evaluated
     net = ddp.wrap_model(model, dctx, device)
     writer = CheckpointWriter(cfg.train.ckpt_dir, keep_ckpts)

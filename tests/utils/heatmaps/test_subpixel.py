@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from models.hourglass import build_model
+from tests.helpers.heatmaps import grid_peak
 from utils.heatmaps.peaks import find_peaks
 from utils.heatmaps.subpixel import GRID_STRIDE, refine_peaks
 
@@ -55,24 +55,12 @@ def test_limits_border_flat_and_half_step():
     np.testing.assert_allclose(refine_peaks(_line({6: np.nan, 10: 1.0, 14: 0.5}), np.array([[0, 10]])), [[0.0, 10.0]])
 
 
-def _network_like(centre: tuple[float, float], size: int = 256, sigma_grid: float = 1.3) -> np.ndarray:
-    """A gaussian on the stride-4 grid, upsampled bilinearly to the input as models/hourglass.py does."""
-    g = size // GRID_STRIDE
-    # grid node i sits at input pixel GRID_STRIDE * i + (GRID_STRIDE - 1) / 2 (align_corners False)
-    node = (np.arange(g) * GRID_STRIDE + (GRID_STRIDE - 1) / 2.0)
-    yy, xx = np.meshgrid(node, node, indexing="ij")
-    s = sigma_grid * GRID_STRIDE
-    coarse = np.exp(-((yy - centre[0]) ** 2 + (xx - centre[1]) ** 2) / (2 * s * s)).astype(np.float32)
-    up = F.interpolate(torch.from_numpy(coarse)[None, None], size=(size, size), mode="bilinear", align_corners=False)
-    return up[0, 0].numpy()
-
-
 def test_refinement_undoes_the_grid_quantisation():
     rng = np.random.default_rng(3)
     err_int, err_sub = [], []
     for _ in range(40):
         c = rng.uniform(40, 210, 2)
-        h = _network_like((float(c[0]), float(c[1])))
+        h = grid_peak((float(c[0]), float(c[1])))
         pk, _ = find_peaks(h, 10, 0.5)
         assert len(pk) == 1
         err_int.append(np.linalg.norm(pk[0] - c))
@@ -104,7 +92,7 @@ def test_evaluation_peaks_follow_the_flag(subpixel):
 
     # two images at two letterbox scales (1 and 0.5), each with its own peak midway between grid nodes (4i + 1.5)
     centres = [(103.5, 147.5), (151.5, 63.5)]
-    heat = torch.from_numpy(np.stack([_network_like(c) for c in centres]))[:, None]
+    heat = torch.from_numpy(np.stack([grid_peak(c) for c in centres]))[:, None]
     geoms = [letterbox_geometry((256, 256), 256, canvas=256), letterbox_geometry((512, 512), 256, canvas=512)]
     assert [g.scale for g in geoms] == [1.0, 0.5]
     found = peaks_in_image_frame(heat, torch.from_numpy(np.stack([g.as_array() for g in geoms])),

@@ -13,6 +13,7 @@ import torch
 from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
 from data.samples.letterbox import letterbox_geometry
 from data.samples.targets import gaussian_heatmap
+from tests.helpers.heatmaps import grid_peak
 from utils.live.inference import CornerDetector, InputSpec, window_median_depth
 
 OFF = (DEFAULT_CROP.top, DEFAULT_CROP.left)
@@ -118,25 +119,11 @@ def test_scaled_input_borders_and_padding(size):
         assert c.depth_m == pytest.approx(float(np.median(1.0 + 0.001 * (OFF[0] + rows))), abs=1e-4)
 
 
-def _grid_gaussian(centre: tuple[float, float], size: int) -> np.ndarray:
-    """A peak as the network draws it: a gaussian on its stride-4 grid, upsampled bilinearly to the input."""
-    import torch.nn.functional as F
-
-    from utils.heatmaps.subpixel import GRID_STRIDE
-
-    node = np.arange(size // GRID_STRIDE) * GRID_STRIDE + (GRID_STRIDE - 1) / 2.0
-    yy, xx = np.meshgrid(node, node, indexing="ij")
-    s = 1.3 * GRID_STRIDE
-    coarse = np.exp(-((yy - centre[0]) ** 2 + (xx - centre[1]) ** 2) / (2 * s * s)).astype(np.float32)
-    return F.interpolate(torch.from_numpy(coarse)[None, None], size=(size, size), mode="bilinear",
-                         align_corners=False)[0, 0].numpy()
-
-
 @pytest.mark.parametrize("subpixel", [True, False])
 def test_live_corners_are_refined_between_grid_nodes(subpixel):
     geom = letterbox_geometry((H, W), 256)
     centre = (111.5, 119.5)  # on the image (input rows 49..205), midway between the grid's nodes (4i + 1.5)
-    det = _detector(_grid_gaussian(centre, 256), 256, subpixel=subpixel)
+    det = _detector(grid_peak(centre, 256), 256, subpixel=subpixel)
     corners = det.detect(_row_ramp()).corners
     assert len(corners) == 1
     want = geom.to_image(np.array([centre]))[0]
