@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="min distance between corners, crop pixels")
     ap.add_argument("--subpixel", type=str2bool, default=True, metavar="BOOL", nargs="?", const=True,
                     help="refine each corner between the heatmap's grid nodes (False: integer input pixels)")
+    ap.add_argument("--input_size", type=int, default=0,
+                    help="network input side (default 0: the one the checkpoint was trained at; docs/results.md "
+                         "measures the shipped model at 320); applies to --compare too")
     ap.add_argument("--window", type=int, default=DEPTH_WINDOW, help="depth median over a (2W+1)-square window")
     ap.add_argument("--intrinsics", default=None,
                     help="fx,fy,cx,cy in full-frame pixels (default: the bag's camera_info, else Xtion "
@@ -302,12 +305,12 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
           "subpixel": args.subpixel, "window": args.window}
     det = CornerDetector.from_checkpoint(args.ckpt, backend=args.backend, onnx_path=args.onnx,
                                          precision=args.precision, device=args.device,
-                                         compile=args.compile, **kw)
+                                         compile=args.compile, input_size=args.input_size, **kw)
     det_b = None
     if args.compare:
         # the comparison model runs on torch (an ONNX file of its own would need a second --onnx)
         det_b = CornerDetector.from_checkpoint(args.compare, precision=args.precision if args.backend == "torch"
-                                               else "fp32", device=args.device, **kw)
+                                               else "fp32", device=args.device, input_size=args.input_size, **kw)
         if det_b.spec != det.spec:
             print(f"note: {args.compare} was trained with other preprocessing ({det_b.spec}); each model gets "
                   f"its own input", file=sys.stderr)

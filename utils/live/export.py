@@ -41,8 +41,11 @@ class LastHeatmap(torch.nn.Module):
         return self.model(x, last_only=True)[-1]
 
 
-def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: bool = True) -> float | None:
-    """Write ``out``; with ``verify``, return the max abs heatmap difference to torch on a test input."""
+def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: bool = True,
+                input_size: int = 0) -> float | None:
+    """Write ``out``; with ``verify``, return the max abs heatmap difference to torch on a test input.
+
+    ``input_size`` > 0: the graph's input side instead of the checkpoint's (realtime.py --input_size)."""
     from data.files.atomic import atomic_write_bytes
     from utils.optional import require
 
@@ -52,7 +55,7 @@ def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: b
                 "the check of the export against torch (python -m utils.live.export; --no_verify skips it)")
     from utils.live.inference import load_checkpoint_model
 
-    model, spec = load_checkpoint_model(ckpt)
+    model, spec = load_checkpoint_model(ckpt, input_size)
     net = LastHeatmap(model).eval()
     x = torch.rand(1, spec.in_channels, spec.input_size, spec.input_size, generator=torch.Generator().manual_seed(0))
     buf = io.BytesIO()
@@ -91,6 +94,7 @@ def max_abs_difference(net: torch.nn.Module, onnx_path: str | Path, x: torch.Ten
 def main(argv: list[str] | None = None) -> int:
     from data.files.errors import DatasetError
     from utils.checkpoint import CheckpointError
+    from utils.config import ConfigError
     from utils.optional import MissingPackageError
 
     ap = argparse.ArgumentParser(allow_abbrev=False, prog="python -m utils.live.export",
@@ -99,13 +103,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="ONNX file to write")
     ap.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
     ap.add_argument("--no_verify", action="store_true", help="skip the onnxruntime-versus-torch check")
+    ap.add_argument("--input_size", type=int, default=0,
+                    help="the graph's input side (default 0: the checkpoint's); realtime.py --input_size must match")
     args = ap.parse_args(argv)
     try:
-        diff = export_onnx(args.ckpt, args.out, args.opset, verify=not args.no_verify)
-    except (CheckpointError, DatasetError, OSError, MissingPackageError) as e:
+        diff = export_onnx(args.ckpt, args.out, args.opset, verify=not args.no_verify, input_size=args.input_size)
+    except (CheckpointError, ConfigError, DatasetError, OSError, MissingPackageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    msg = f"wrote {args.out} (opset {args.opset}, dynamic batch)"
+    size = f", input {args.input_size}" if args.input_size else ""
+    msg = f"wrote {args.out} (opset {args.opset}, dynamic batch{size})"
     if diff is not None:
         msg += f"; onnxruntime vs torch max abs heatmap difference {diff:.2e}"
     print(msg)

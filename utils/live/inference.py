@@ -211,7 +211,8 @@ def onnx_network(path: str | Path, spec: InputSpec, threads: int = 0) -> Network
     want = [spec.in_channels, spec.input_size, spec.input_size]
     if list(inp.shape[1:]) != want:
         raise DatasetError(f"{path}: ONNX input is {inp.shape}, but the checkpoint's preprocessing gives "
-                           f"[batch, {', '.join(map(str, want))}]; export it from this checkpoint")
+                           f"[batch, {', '.join(map(str, want))}]; export it from this checkpoint "
+                           f"(python -m utils.live.export, with the same --input_size)")
     name, out_name = inp.name, sess.get_outputs()[0].name
 
     def run(x: torch.Tensor) -> torch.Tensor:
@@ -226,13 +227,21 @@ def _ort_providers(ort) -> list[str]:
     return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in have]
 
 
-def load_checkpoint_model(ckpt: str | Path) -> tuple[torch.nn.Module, InputSpec]:
-    """Model with the checkpoint's weights and the preprocessing stored with it."""
+def load_checkpoint_model(ckpt: str | Path, input_size: int = 0) -> tuple[torch.nn.Module, InputSpec]:
+    """Model with the checkpoint's weights and the preprocessing stored with it.
+
+    ``input_size`` > 0 runs the network at that input instead of the one it was trained at (the hourglass is
+    fully convolutional; docs/results.md measures what a larger input gives)."""
     from utils.builders import load_for_inference
-    from utils.config import Config
+    from utils.config import Config, validate_config
 
     cfg = Config()
-    model, _ = load_for_inference(str(ckpt), cfg, set())
+    given = set()
+    if input_size:
+        cfg.set("input_size", int(input_size))
+        given.add("input_size")
+        validate_config(cfg)  # the one place that knows the smallest size: a ConfigError, one line
+    model, _ = load_for_inference(str(ckpt), cfg, given)
     return model, InputSpec.from_data_config(cfg.data_config())
 
 
@@ -267,15 +276,16 @@ class CornerDetector:
     @classmethod
     def from_checkpoint(cls, ckpt: str | Path, *, backend: str = "torch", onnx_path: str | Path | None = None,
                         precision: str = "fp32", device: str = "cpu", compile: bool = False,
-                        **kw) -> CornerDetector:
+                        input_size: int = 0, **kw) -> CornerDetector:
         """Detector from a checkpoint (torch) or a checkpoint plus its ONNX export (onnx).
 
         ``compile`` (torch backend): ``torch.compile`` the folded model; a slow first frame, faster after.
+        ``input_size`` > 0: the network input instead of the checkpoint's (an ONNX export must have it too).
         """
         from utils.runtime import pick_device
 
         dev = pick_device(device)
-        model, spec = load_checkpoint_model(ckpt)
+        model, spec = load_checkpoint_model(ckpt, input_size)
         if backend == "torch":
             net = torch_network(model, choose_precision(precision, dev), dev, compile=compile)
         elif backend == "onnx":

@@ -263,6 +263,7 @@ class Column:
     path: str
     evaluator: object = None
     warnings: list = field(default_factory=list)
+    trained_input_size: int = 0  # the checkpoint's own input size (the evaluator's may be another: --input_size)
 
 
 def parse_loo(spec: str) -> tuple[str, Row]:
@@ -350,7 +351,8 @@ def checkpoint_warnings(path: str, ckpt: dict, held_out: Row | None = None) -> l
 
 
 def load_column(label: str, path: str, device: str, precision: str, batch_size: int,
-                held_out: Row | None = None, subpixel: bool = True) -> Column:
+                held_out: Row | None = None, subpixel: bool = True, input_size: int = 0) -> Column:
+    """``input_size`` > 0: read the checkpoint at that network input instead of the one it was trained at."""
     from utils.checkpoint import read_checkpoint
     from utils.config import Config
     from utils.training.evaluate import load_evaluator
@@ -358,7 +360,12 @@ def load_column(label: str, path: str, device: str, precision: str, batch_size: 
     ckpt = read_checkpoint(path)  # a clear CheckpointError for a missing or broken file
     cfg = Config.of(train=False, ckpt=path, device=device, precision=precision, batch_size=batch_size, workers=0,
                     subpixel=subpixel)
-    col = Column(label, path, load_evaluator(cfg, set()), checkpoint_warnings(path, ckpt, held_out))
+    given = set()
+    if input_size:
+        cfg.set("input_size", input_size)
+        given.add("input_size")
+    trained = int((ckpt.get("data_config") or {}).get("input_size", 0) or 0)
+    col = Column(label, path, load_evaluator(cfg, given), checkpoint_warnings(path, ckpt, held_out), trained)
     return col
 
 
@@ -408,6 +415,25 @@ def unique_labels(paths: list[str], labels: list[str]) -> list[str]:
     return labels
 
 
+def parse_input_sizes(specs: list[str], labels: list[str]) -> dict[str, int]:
+    """``--input_size LABEL=S`` values: the column ``LABEL`` reads its checkpoint at network input ``S``."""
+    sizes = {}
+    for spec in specs:
+        lab, sep, val = spec.rpartition("=")
+        if not sep or not lab:
+            raise BenchmarkError(f"--input_size {spec!r}: expected LABEL=SIZE, e.g. new=320")
+        if lab not in labels:
+            raise BenchmarkError(f"--input_size {spec!r}: {lab!r} is not one of the labels ({', '.join(labels)})")
+        try:
+            size = int(val)
+        except ValueError:
+            size = 0
+        if size < 64:  # the network shrinks its input 64-fold (as --input_size checks)
+            raise BenchmarkError(f"--input_size {spec!r}: the size must be an integer of at least 64 pixels")
+        sizes[lab] = size
+    return sizes
+
+
 def run(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
@@ -426,10 +452,13 @@ def run(args: argparse.Namespace) -> dict:
     unknown = sorted(set(args.integer) - set(labels))
     if unknown:
         raise BenchmarkError(f"--integer {unknown[0]!r}: not one of the labels ({', '.join(labels)})")
-    columns = [load_column(lab, p, args.device, args.precision, args.batch_size, subpixel=lab not in args.integer)
+    sizes = parse_input_sizes(args.input_size, labels)
+    columns = [load_column(lab, p, args.device, args.precision, args.batch_size, subpixel=lab not in args.integer,
+                           input_size=sizes.get(lab, 0))
                for lab, p in zip(labels, args.ckpt)]
     loo_cols = [load_column(f"{loo_column} (leave-one-out)", c, args.device, args.precision, args.batch_size, row,
-                            subpixel=loo_column not in args.integer)  # read as the column it counts for
+                            subpixel=loo_column not in args.integer,  # read as the column it counts for
+                            input_size=sizes.get(loo_column, 0))
                 for c, row in loo_specs]
     warnings = [w for c in columns + loo_cols for w in c.warnings]
     for w in warnings:
@@ -501,6 +530,7 @@ def run(args: argparse.Namespace) -> dict:
         "targets": TARGETS,
         "checkpoints": [{"label": c.label, "path": c.path, "device": str(c.evaluator.device),
                          "precision": c.evaluator.precision, "data_config": c.evaluator.cfg.data_config(),
+                         "trained_input_size": c.trained_input_size,
                          "peaks": "sub-pixel" if c.evaluator.ev.subpixel else "integer"}
                         for c in columns],
         "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column,
@@ -570,9 +600,14 @@ def markdown(report: dict) -> str:
     for k, name in names.items():
         summ.append(f"| target: {name} | " + " | ".join("MET" if s[lab]["targets"][k]["met"] else "MISSED"
                                                        for lab in labels) + " |")
-    ckpts = "\n".join(f"- `{c['label']}`: `{c['path']}` ({c['device']}, {c['precision']}; input "
-                      f"{c['data_config']['input_size']}, channels {c['data_config']['channels']}, depth_norm "
-                      f"{c['data_config']['depth_norm']}; {c.get('peaks', 'integer')} peaks)"
+
+    def input_of(c: dict) -> str:
+        size, trained = c["data_config"]["input_size"], c.get("trained_input_size") or 0
+        return f"input {size}" + (f" (trained at {trained}; --input_size)" if trained and trained != size else "")
+
+    ckpts = "\n".join(f"- `{c['label']}`: `{c['path']}` ({c['device']}, {c['precision']}; {input_of(c)}, "
+                      f"channels {c['data_config']['channels']}, depth_norm {c['data_config']['depth_norm']}; "
+                      f"{c.get('peaks', 'integer')} peaks)"
                       for c in report["checkpoints"])
     loo = "".join(f"\n- leave-one-out: `{x['ckpt']}` on the row {x['row']}, in the column `{x['column']}`"
                   for x in report["loo"])
@@ -699,6 +734,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--integer", action="append", default=[], metavar="LABEL",
                     help="the column of this label reads integer peaks (the report's; --subpixel False) instead of "
                          "sub-pixel ones: the same checkpoint twice, with and without, shows what refinement gives")
+    ap.add_argument("--input_size", action="append", default=[], metavar="LABEL=SIZE",
+                    help="the column of this label reads its checkpoint at network input SIZE instead of the size it "
+                         "was trained at (main.py's --input_size in evaluation), e.g. new=320")
     ap.add_argument("--loo_column", default="", help="the column the leave-one-out rows count for (default: the first)")
     ap.add_argument("--num", type=int, default=0, help=f"samples per generated row (default {DEFAULT_NUM}; "
                                                       f"--quick: {QUICK_NUM})")

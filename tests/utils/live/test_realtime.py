@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shutil
@@ -292,6 +293,40 @@ def test_cli_folder_stdout_and_intrinsics_flag(tiny_ckpt, tmp_path, capsys):
         assert c["xyz_m"][1] == pytest.approx((c["frame_rc"][0] - 240) * c["depth_m"] / 600, abs=2e-4)
     assert realtime.main(["--ckpt", str(tmp_path / "nope.pth"), "--source", str(tmp_path / "d")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_input_size_flag_runs_the_network_at_that_size(tiny_ckpt, tmp_path, capsys):
+    frame = np.full(FRAME_SHAPE, 1.0, np.float32)
+    frame[200:300, 250:400] -= 0.05
+    own = CornerDetector.from_checkpoint(tiny_ckpt, threshold=1e-3)
+    big = CornerDetector.from_checkpoint(tiny_ckpt, threshold=1e-3, input_size=128)
+    assert own.spec.input_size == 64 and big.spec.input_size == 128
+    assert big.spec == dataclasses.replace(own.spec, input_size=128)  # nothing else of the preprocessing moves
+    a, b = own.detect(frame), big.detect(frame)
+    assert a.heat.shape[-2:] == (64, 64) and b.heat.shape[-2:] == (128, 128)
+    assert b.corners
+    for c in b.corners:  # mapped back through the 128-pixel letterbox: inside the crop, in frame pixels
+        r, col = c.frame_rc
+        assert DEFAULT_CROP.top <= r < DEFAULT_CROP.top + DEFAULT_CROP.height
+        assert DEFAULT_CROP.left <= col < DEFAULT_CROP.left + DEFAULT_CROP.width
+    write_dataset(tmp_path / "d", n_train=1, n_val=0)
+    base = ["--ckpt", str(tiny_ckpt), "--source", str(tmp_path / "d"), "--display", "off", "--max_frames", "1"]
+    assert realtime.main([*base, "--input_size", "128"]) == 0
+    assert "input 128 px" in capsys.readouterr().err
+    assert realtime.main([*base, "--input_size", "32"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--input_size" in err[0] and "at least 64" in err[0]
+    # an ONNX graph is exported at one size: the detector at another refuses it, naming the flag
+    from utils.live.export import main as export_main
+
+    onnx128 = tmp_path / "m128.onnx"
+    assert export_main(["--ckpt", str(tiny_ckpt), "--out", str(onnx128), "--input_size", "128"]) == 0
+    assert "input 128" in capsys.readouterr().out
+    ob = CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx128, threshold=1e-3,
+                                        input_size=128)
+    assert float((ob.detect(frame).heat - b.heat).abs().max()) < 1e-4
+    with pytest.raises(Exception, match="same --input_size"):
+        CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx128)
 
 
 # --- fast inference: ONNX and bf16 -------------------------------------------------------------

@@ -166,14 +166,19 @@ def test_benchmark_metrics_equal_main_evaluation(tmp_path, tiny_dataset):
     ck = tiny_ckpt(tmp_path / "a.pth", 1)
     from utils.training.evaluate import run_evaluation
 
-    for subpixel in (True, False):  # a column's peaks are main.py's with the same --subpixel
-        cfg = Config.of(train=False, ckpt=str(ck), data_dir=str(data), subpixel=subpixel)
-        ref = run_evaluation(cfg, set(), show_progress=False)["val"]
-        col = gb.load_column("a", str(ck), "auto", "auto", 1, subpixel=subpixel)
+    losses = {}
+    # a column's peaks are main.py's with the same --subpixel, its input main.py's with the same --input_size
+    for subpixel, size in ((True, 0), (False, 0), (True, 128)):
+        cfg = Config.of(train=False, ckpt=str(ck), data_dir=str(data), subpixel=subpixel, input_size=size or 64)
+        ref = run_evaluation(cfg, {"input_size"} if size else set(), show_progress=False)["val"]
+        col = gb.load_column("a", str(ck), "auto", "auto", 1, subpixel=subpixel, input_size=size)
         assert col.evaluator.ev.subpixel is subpixel
+        assert col.evaluator.cfg.data.input_size == (size or 64) and col.trained_input_size == 64
         got = gb.evaluate_folder(col, data / "val_dataset")
         for k in ("recall", "precision1", "precision2", "precision3", "precision4", "images", "loss"):
             assert got[k] == ref[k] or (math.isnan(got[k]) and math.isnan(ref[k])), k
+        losses[size] = got["loss"]
+    assert losses[128] != losses[0]  # the network did run at the other size
 
 
 def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dataset):
@@ -188,7 +193,7 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     args = ["--ckpt", str(a), "--ckpt", str(b), "--label", "old", "--label", "new", "--quick", "--cache", str(cache),
             "--data_dir", str(default), "--real", str(real), "--real", str(flat),
             "--loo", f"{loo}:tilt=25-40", "--loo_column", "new", "--out", str(out), "--no_progress",
-            "--integer", "old"]
+            "--integer", "old", "--input_size", "new=128"]
     assert gb.main(args) == 0
     printed = capsys.readouterr().out
     md = (out / "generalization.md").read_text()
@@ -201,6 +206,10 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     assert [c["peaks"] for c in rep["checkpoints"]] == ["integer", "sub-pixel"]
     assert [x["peaks"] for x in rep["loo"]] == ["sub-pixel"]  # read as its column, "new", is
     assert "depth_norm height; integer peaks)" in md and "depth_norm height; sub-pixel peaks)" in md
+    # --input_size new=128: that column (and the leave-one-out row it counts) runs at 128, the other at its own 64
+    assert [(c["data_config"]["input_size"], c["trained_input_size"]) for c in rep["checkpoints"]] == [(64, 64),
+                                                                                                       (128, 64)]
+    assert "input 64, channels" in md and "input 128 (trained at 64; --input_size)" in md
     kinds = [r["kind"] for r in rep["rows"]]
     assert kinds == ["generated"] * len(gb.QUICK_ROWS) + ["reference"] * 3 + ["loo"]
     for r in rep["rows"]:
@@ -215,7 +224,8 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     tilt = next(r for r in rep["rows"] if r["key"] == "tilt=25-40")
     assert lr["factor"] == "tilt" and lr["value"] == "25-40" and lr["ckpt"] == str(loo)
     assert lr["path"] == tilt["path"] and lr["seed"] == tilt["seed"]
-    direct = gb.evaluate_folder(gb.load_column("x", str(loo), "auto", "auto", 1), Path(tilt["path"]) / "val_dataset")
+    direct = gb.evaluate_folder(gb.load_column("x", str(loo), "auto", "auto", 1, input_size=128),  # as "new" is read
+                                Path(tilt["path"]) / "val_dataset")
     assert lr["results"]["new"]["loss"] == direct["loss"] != tilt["results"]["new"]["loss"]
     assert all(25 <= s["factors"]["tilt_deg"] <= 40 for s in gb.row_samples(Path(lr["path"])))
     # median over the generated rows, worst with the leave-one-out row, for each column
@@ -267,6 +277,10 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
     assert "label" in _error(["--ckpt", str(ck), "--label", "a", "--label", "b", *base], capsys)
     assert "--integer 'b': not one of the labels (a)" in _error(["--ckpt", str(ck), "--label", "a", "--integer", "b",
                                                                   *base], capsys)
+    for spec, want in (("b=128", "'b' is not one of the labels (a)"), ("128", "expected LABEL=SIZE"),
+                       ("a=32", "the size must be an integer of at least 64"), ("a=big", "the size must be")):
+        assert f"--input_size {spec!r}: {want}" in _error(["--ckpt", str(ck), "--label", "a", "--input_size", spec,
+                                                            *base], capsys)
     assert "folder not found" in _error(["--ckpt", str(ck), "--real", str(tmp_path / "none"), *base], capsys)
     trunc = tmp_path / "trunc.pth"
     trunc.write_bytes(ck.read_bytes()[:3000])
