@@ -46,7 +46,8 @@ class DataSettings:
                           choices=("max", "height", "plane"), stored=("data_config",))
     crop: str = opt(str(DEFAULT_CROP), "crop box of full 480x640 frames, top,left,height,width; 'none' keeps "
                                        "images as they are", stored=("data_config",))
-    input_size: int = opt(CANVAS, "side of the square network input; the 495 canvas is scaled to it",
+    input_size: int = opt(CANVAS, "side of the square network input; the 495 canvas is scaled to it (given "
+                                  "with --train False, it reads a checkpoint at another input)",
                           stored=("data_config",))
     sigma: float = opt(SIGMA, "std of the target gaussians, in cropped-frame pixels", stored=("data_config",))
     rotate: float = opt(0.0, "random rotation within +-DEG during training (0 = off)")
