@@ -390,9 +390,9 @@ def main(argv: list[str] | None = None) -> int:
 
     full = sys.argv if argv is None else ["realtime.py", *argv]
     # roslaunch and ros2 launch append remappings and --ros-args: those are for the ROS client, not for argparse
-    args = build_parser().parse_args(strip_ros_args(full[1:]))
-    args.ros_argv = full
     try:
+        args = build_parser().parse_args(strip_ros_args(full[1:]))  # a bad value is a ConfigError: one line
+        args.ros_argv = full
         return run(args)
     except (DatasetError, CheckpointError, ValueError, OSError, MissingPackageError) as e:
         print(f"error: {e}", file=sys.stderr)

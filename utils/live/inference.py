@@ -235,7 +235,7 @@ def load_checkpoint_model(ckpt: str | Path, input_size: int = 0) -> tuple[torch.
     from utils.builders import load_for_inference
     from utils.config import Config, validate_config
 
-    cfg = Config()
+    cfg = Config.of(train=False)  # an inference: the training-only checks must not judge the size
     given = set()
     if input_size:
         cfg.set("input_size", int(input_size))

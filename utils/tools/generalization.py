@@ -430,6 +430,8 @@ def parse_input_sizes(specs: list[str], labels: list[str]) -> dict[str, int]:
             size = 0
         if size < 64:  # the network shrinks its input 64-fold (as --input_size checks)
             raise BenchmarkError(f"--input_size {spec!r}: the size must be an integer of at least 64 pixels")
+        if lab in sizes:
+            raise BenchmarkError(f"--input_size {spec!r}: {lab!r} was given a size already ({sizes[lab]})")
         sizes[lab] = size
     return sizes
 
@@ -533,7 +535,7 @@ def run(args: argparse.Namespace) -> dict:
                          "trained_input_size": c.trained_input_size,
                          "peaks": "sub-pixel" if c.evaluator.ev.subpixel else "integer"}
                         for c in columns],
-        "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column,
+        "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column, "input_size": col.evaluator.cfg.data.input_size,
                  "peaks": "sub-pixel" if col.evaluator.ev.subpixel else "integer"}
                 for (ckpt, row), col in zip(loo_specs, loo_cols)],
         "rows": out_rows, "summary": summary, "warnings": warnings,

@@ -15,6 +15,7 @@ import torch
 
 import realtime
 from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
+from data.files.errors import DatasetError
 from data.files.images import read_depth, write_depth_tif, write_rgb_png
 from data.samples.dataset import CornerDataset, DataConfig
 from data.samples.targets import gaussian_heatmap
@@ -295,7 +296,7 @@ def test_cli_folder_stdout_and_intrinsics_flag(tiny_ckpt, tmp_path, capsys):
     assert "checkpoint not found" in capsys.readouterr().err
 
 
-def test_input_size_flag_runs_the_network_at_that_size(tiny_ckpt, tmp_path, capsys):
+def test_input_size_flag_runs_the_network_at_that_size(tiny_ckpt, tmp_path, capsys, monkeypatch):
     frame = np.full(FRAME_SHAPE, 1.0, np.float32)
     frame[200:300, 250:400] -= 0.05
     own = CornerDetector.from_checkpoint(tiny_ckpt, threshold=1e-3)
@@ -313,19 +314,38 @@ def test_input_size_flag_runs_the_network_at_that_size(tiny_ckpt, tmp_path, caps
     base = ["--ckpt", str(tiny_ckpt), "--source", str(tmp_path / "d"), "--display", "off", "--max_frames", "1"]
     assert realtime.main([*base, "--input_size", "128"]) == 0
     assert "input 128 px" in capsys.readouterr().err
-    assert realtime.main([*base, "--input_size", "32"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--input_size" in err[0] and "at least 64" in err[0]
+    assert realtime.main([*base, "--input_size", "64"]) == 0  # its own size: the training-only checks stay out
+    assert "input 64 px" in capsys.readouterr().err
+    for bad, why in (("32", "at least 64"), ("abc", "invalid int value")):
+        assert realtime.main([*base, "--input_size", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:") and "input_size" in err[0] and why in err[0], err
+    # --compare is read at the same size
+    seen = []
+    real = CornerDetector.from_checkpoint.__func__
+
+    def spy(cls, ckpt, **kw):
+        det = real(cls, ckpt, **kw)
+        seen.append(det.spec.input_size)
+        return det
+
+    monkeypatch.setattr(CornerDetector, "from_checkpoint", classmethod(spy))
+    assert realtime.main([*base, "--input_size", "128", "--compare", str(tiny_ckpt)]) == 0
+    assert seen == [128, 128]
+    monkeypatch.undo()
+    capsys.readouterr()
     # an ONNX graph is exported at one size: the detector at another refuses it, naming the flag
     from utils.live.export import main as export_main
 
     onnx128 = tmp_path / "m128.onnx"
     assert export_main(["--ckpt", str(tiny_ckpt), "--out", str(onnx128), "--input_size", "128"]) == 0
-    assert "input 128" in capsys.readouterr().out
+    capsys.readouterr()
+    assert export_main(["--ckpt", str(tiny_ckpt), "--out", str(tmp_path / "m64.onnx"), "--input_size", "64",
+                        "--no_verify"]) == 0
     ob = CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx128, threshold=1e-3,
                                         input_size=128)
     assert float((ob.detect(frame).heat - b.heat).abs().max()) < 1e-4
-    with pytest.raises(Exception, match="same --input_size"):
+    with pytest.raises(DatasetError, match="same --input_size"):
         CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx128)
 
 

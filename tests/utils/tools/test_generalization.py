@@ -204,7 +204,7 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     assert md.split("| row |")[1].split("\n\n")[0] in printed  # the table is printed
     assert [c["label"] for c in rep["checkpoints"]] == ["old", "new"]
     assert [c["peaks"] for c in rep["checkpoints"]] == ["integer", "sub-pixel"]
-    assert [x["peaks"] for x in rep["loo"]] == ["sub-pixel"]  # read as its column, "new", is
+    assert [(x["peaks"], x["input_size"]) for x in rep["loo"]] == [("sub-pixel", 128)]  # read as its column is
     assert "depth_norm height; integer peaks)" in md and "depth_norm height; sub-pixel peaks)" in md
     # --input_size new=128: that column (and the leave-one-out row it counts) runs at 128, the other at its own 64
     assert [(c["data_config"]["input_size"], c["trained_input_size"]) for c in rep["checkpoints"]] == [(64, 64),
@@ -281,6 +281,8 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
                        ("a=32", "the size must be an integer of at least 64"), ("a=big", "the size must be")):
         assert f"--input_size {spec!r}: {want}" in _error(["--ckpt", str(ck), "--label", "a", "--input_size", spec,
                                                             *base], capsys)
+    assert "--input_size 'a=320': 'a' was given a size already (128)" in _error(
+        ["--ckpt", str(ck), "--label", "a", "--input_size", "a=128", "--input_size", "a=320", *base], capsys)
     assert "folder not found" in _error(["--ckpt", str(ck), "--real", str(tmp_path / "none"), *base], capsys)
     trunc = tmp_path / "trunc.pth"
     trunc.write_bytes(ck.read_bytes()[:3000])
