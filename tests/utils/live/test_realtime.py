@@ -340,8 +340,10 @@ def test_input_size_flag_runs_the_network_at_that_size(tiny_ckpt, tmp_path, caps
     onnx128 = tmp_path / "m128.onnx"
     assert export_main(["--ckpt", str(tiny_ckpt), "--out", str(onnx128), "--input_size", "128"]) == 0
     capsys.readouterr()
-    assert export_main(["--ckpt", str(tiny_ckpt), "--out", str(tmp_path / "m64.onnx"), "--input_size", "64",
-                        "--no_verify"]) == 0
+    onnx64 = tmp_path / "m64.onnx"  # its own size given explicitly: below 128, which only training refuses
+    assert export_main(["--ckpt", str(tiny_ckpt), "--out", str(onnx64), "--input_size", "64", "--no_verify"]) == 0
+    o64 = CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx64, threshold=1e-3)
+    assert float((o64.detect(frame).heat - a.heat).abs().max()) < 1e-4
     ob = CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx128, threshold=1e-3,
                                         input_size=128)
     assert float((ob.detect(frame).heat - b.heat).abs().max()) < 1e-4
