@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 import types
+import warnings
 import xmlrpc.client
 from pathlib import Path
 
@@ -289,6 +290,16 @@ def _master_pid(uri: str) -> int | None:
         return None
 
 
+def _rosout_up(uri: str) -> bool:
+    """Whether roscore's rosout node has subscribed to /rosout: roscore is fully up only then (the master
+    answers first; every node that starts before rosout gets a connection from it later)."""
+    try:
+        code, _msg, (_pubs, subs, _srvs) = xmlrpc.client.ServerProxy(uri).getSystemState("/test")
+    except (OSError, xmlrpc.client.Error):
+        return False
+    return code == 1 and any(topic == "/rosout" and "/rosout" in nodes for topic, nodes in subs)
+
+
 def _parent_pid(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 
@@ -308,9 +319,9 @@ def _start_roscore(home: Path) -> tuple[subprocess.Popen, dict]:
         while core.poll() is None and time.monotonic() < end:
             pid = _master_pid(env["ROS_MASTER_URI"])
             # ours, not another run's master on the port (its nodes and ours would share names and kick each other)
-            if pid is not None and _parent_pid(pid) == core.pid:
+            if pid is not None and _parent_pid(pid) == core.pid and _rosout_up(env["ROS_MASTER_URI"]):
                 return core, env
-            time.sleep(0.1)  # polls a condition: our master answers
+            time.sleep(0.1)  # polls a condition: our master answers and its rosout node has subscribed
         _stop(core)
     raise AssertionError("roscore did not start on a port of its own:\n" + (home / "roscore.log").read_text())
 
@@ -436,52 +447,117 @@ def _kill_processes_mentioning(text: str) -> None:
 
 
 # --- the node -----------------------------------------------------------------------------------
+class SilentLink(AssertionError):
+    """The end-to-end test's known intermittent failure: the node alive, its camera links up, and not one
+    message (not even the latched camera_info) reached its callbacks."""
+
+
+SILENT_S = 45.0  # after the links are up, camera_info arrives in well under a second; 45 s means it never will
+ATTEMPTS = 3
+BURST = 12  # frames published back to back, faster than the node
+
+
+def retry_silent_links(attempt, names: list[str]):
+    """``attempt(name)`` for each name in turn until one returns; a :class:`SilentLink` is reported as a warning
+    (the diagnostics in full) and the next name tried with new processes; any other failure fails at once."""
+    for k, name in enumerate(names):
+        try:
+            return attempt(name)
+        except SilentLink as e:
+            if k == len(names) - 1:
+                raise AssertionError(f"silent links in all {len(names)} attempts; the last:\n{e}") from None
+            warnings.warn(f"attempt {k + 1} of {len(names)} ({name}): silent links, retrying with new processes:\n{e}",
+                          stacklevel=2)
+    raise AssertionError("no attempt")
+
+
+def wait_camera_info(node: Proc, timeout: float = SILENT_S) -> None:
+    """The node's first camera_info line; :class:`SilentLink` when it is alive and no callback ever ran."""
+    try:
+        node.wait_line(r"^camera_info from .*fx 525 fy 523 cx 318 cy 242 \(640x480\)", timeout=timeout)
+    except AssertionError as e:
+        if node.p.poll() is None and re.search(r"^ros state: callbacks camera_info 0, rgb 0, depth 0$", str(e), re.M):
+            raise SilentLink(str(e)) from None
+        raise
+
+
+def test_retry_silent_links_retries_that_failure_only():
+    calls = []
+
+    def flaky(name):
+        calls.append(name)
+        if len(calls) < 3:
+            raise SilentLink(f"nothing on {name}")
+        return name
+
+    with pytest.warns(UserWarning) as warned:
+        assert retry_silent_links(flaky, ["a", "b", "c"]) == "c"
+    assert calls == ["a", "b", "c"]
+    assert [str(w.message) for w in warned] == [
+        f"attempt {k} of 3 ({n}): silent links, retrying with new processes:\nnothing on {n}"
+        for k, n in ((1, "a"), (2, "b"))]
+    calls.clear()
+    with pytest.raises(AssertionError, match=r"silent links in all 2 attempts; the last:\nnothing on b"):
+        with pytest.warns(UserWarning):
+            retry_silent_links(flaky, ["a", "b"])
+
+    def wrong(name):
+        calls.append(name)
+        raise AssertionError("wrong corners")
+
+    calls.clear()
+    with pytest.raises(AssertionError, match="^wrong corners$"):
+        retry_silent_links(wrong, ["a", "b", "c"])
+    assert calls == ["a"]  # any other failure is never retried
+
+
+class _FakeNode:
+    """A Proc stand-in for wait_camera_info: alive or not, and what its failed wait says."""
+
+    def __init__(self, alive: bool, text: str):
+        self.p = types.SimpleNamespace(poll=lambda: None if alive else 1)
+        self.text = text
+
+    def wait_line(self, *_a, **_k):
+        raise AssertionError(self.text)
+
+
+def test_only_a_live_node_with_no_callbacks_is_a_silent_link():
+    silent = "stderr:\n...\n--- node ros state:\nros state: callbacks camera_info 0, rgb 0, depth 0\nros state end"
+    with pytest.raises(SilentLink):
+        wait_camera_info(_FakeNode(True, silent))
+    for node in (_FakeNode(False, silent),  # it died: a crash, not the silent links
+                 _FakeNode(True, silent.replace("camera_info 0", "camera_info 1")),  # a callback ran
+                 _FakeNode(True, "stderr:\nTraceback ...")):  # no state at all
+        with pytest.raises(AssertionError) as e:
+            wait_camera_info(node)
+        assert type(e.value) is AssertionError
+
+
+@needs_ros
+def test_a_live_node_that_received_nothing_is_a_silent_link(ros_env, ckpt):
+    """The signature read off a real node's diagnostics: subscribed, alive, and no camera ever published."""
+    node = Proc(node_cmd(ckpt, "cam_h"), ros_env)
+    try:
+        node.wait_line(r"^node /corners_cam_h: waiting for ")
+        with pytest.raises(SilentLink):
+            wait_camera_info(node, timeout=1.0)
+    finally:
+        node.kill()
+
+
 @needs_ros
 # Known intermittent failure, not yet understood: on a loaded Intel Xeon (3 of about 12 full-suite runs) the
 # node's subscriptions connect (both ends' rospy logs show each link added once) yet no message reaches its
-# callbacks, not even camera_info sent again after the links are up, for 90 s. Not a port clash (the fixture now
-# refuses another run's master) and not the latch. A failure now prints the node's and the peer's thread stacks
-# (SIGUSR1), both sides' TCP queues and the rospy logs; until the cause is found it runs on request only, so that
-# it cannot turn CI red at random. (On an AVX2 EPYC it passed in all 18 runs tried,
-# 12 of them beside other CPU load.)
-@pytest.mark.skipif(os.environ.get("TOWEL_ROS_FLAKY") != "1",
-                    reason="intermittent: subscriptions connect but deliver nothing under load (see comment); "
-                           "run with TOWEL_ROS_FLAKY=1")
+# callbacks, not even camera_info sent again after the links are up, for 90 s; a node started afterwards in the
+# same run (the stopped-camera test's) received everything. Not a port clash (the fixture refuses another run's
+# master), not the latch, and since roscore counts as up only once rosout has subscribed, not a node started
+# before rosout. On exactly that failure (alive, links up, no callback ever ran) the test reports the node's and
+# the camera's stacks, ROS states and TCP queues as a warning and starts both again, up to ATTEMPTS times; any
+# other failure fails at once. (On an AVX2 EPYC it passed in all 18 runs tried, 12 of them beside CPU load.)
 def test_node_publishes_the_corners_of_the_folder_run(ros_env, ckpt, frames_dir, reference):
-    ns = "cam_a"
-    out_ns = f"/corners_{ns}"
-    node = Proc(node_cmd(ckpt, ns, "--publish", "--poses_topic", f"{out_ns}/poses", "--json_topic", f"{out_ns}/json",
-                         "--markers_topic", f"{out_ns}/markers", "--image_topic", f"{out_ns}/image"), ros_env)
-    peer = None
-    try:
-        peer = Peer(ros_env, frames_dir, topics(ns), out_ns=out_ns)
-        assert peer.ask(cmd="wait_links", timeout=TIMEOUT)["ok"]
-        node.wait_line(r"^camera_info from .*fx 525 fy 523 cx 318 cy 242 \(640x480\)")  # latched, before any frame
-        stamps: dict[float, int] = {}
-        # one frame at a time, each awaited: none is dropped; frames 1, 3, 5 come without RGB
-        for i in range(6):
-            stamps[peer.ask(cmd="publish", i=i, rgb=i % 2 == 0)["stamp"]] = i
-            assert peer.ask(cmd="wait", kind="poses", n=i + 1)["ok"]
-        # a burst, faster than the node: the latest frame wins, the others are dropped (and counted)
-        burst = 12
-        b = peer.ask(cmd="burst", n=burst)
-        stamps.update(zip(b["stamps"], b["frames"]))
-        last = b["stamps"][-1]
-        got = peer.ask(cmd="dump")
-        end = time.monotonic() + TIMEOUT
-        while last not in [p["stamp"] for p in got["poses"]]:  # the burst's last frame is always processed
-            assert time.monotonic() < end, "the burst's last frame was never published"
-            assert peer.ask(cmd="wait", kind="poses", n=len(got["poses"]) + 1)["ok"]
-            got = peer.ask(cmd="dump")
-        assert peer.ask(cmd="wait", kind="json", n=len(got["poses"]))["ok"]
-        assert peer.ask(cmd="wait", kind="markers", n=len(got["poses"]))["ok"]
-        got = peer.ask(cmd="dump")
-        node.p.send_signal(signal.SIGINT)
-        assert node.finish() == 130
-    finally:
-        if peer is not None:
-            peer.close()
-        node.kill()
+    got, stamps, summary = retry_silent_links(lambda ns: _publish_and_record(ros_env, ckpt, frames_dir, ns),
+                                              ["cam_a", "cam_a2", "cam_a3"][:ATTEMPTS])
     poses = got["poses"]
     assert [stamps[p["stamp"]] for p in poses[:6]] == list(range(6))
     for p in poses:  # every published frame, burst included
@@ -500,11 +576,49 @@ def test_node_publishes_the_corners_of_the_folder_run(ros_env, ckpt, frames_dir,
     assert got["image"] and all(im["encoding"] == "rgb8" and im["shape"] == [CROP_SHAPE[0], 2 * 495 + 4]
                                 and im["bytes"] == im["shape"][0] * im["shape"][1] * 3 for im in got["image"])
     # the final line: frames processed, dropped of received, stamp-to-PoseArray latency
-    m = SUMMARY.match(node.lines["err"][-1])
-    assert m, node.lines["err"][-1]
+    m = SUMMARY.match(summary)
+    assert m, summary
     processed, dropped, received = int(m.group(1)), int(m.group(2)), int(m.group(3))
-    assert processed == len(poses) and received == 6 + burst and processed + dropped == received
+    assert processed == len(poses) and received == 6 + BURST and processed + dropped == received
     assert dropped > 0 and m.group(4) not in (None, "nan")
+
+
+def _publish_and_record(ros_env, ckpt, frames_dir, ns: str) -> tuple[dict, dict[float, int], str]:
+    """One run of the end-to-end scenario under node name ``corners_<ns>``: what the camera's peer recorded,
+    the stamp -> frame map, and the node's final line."""
+    out_ns = f"/corners_{ns}"
+    node = Proc(node_cmd(ckpt, ns, "--publish", "--poses_topic", f"{out_ns}/poses", "--json_topic", f"{out_ns}/json",
+                         "--markers_topic", f"{out_ns}/markers", "--image_topic", f"{out_ns}/image"), ros_env)
+    peer = None
+    try:
+        peer = Peer(ros_env, frames_dir, topics(ns), out_ns=out_ns)
+        assert peer.ask(cmd="wait_links", timeout=TIMEOUT)["ok"]
+        wait_camera_info(node)  # latched, before any frame
+        stamps: dict[float, int] = {}
+        # one frame at a time, each awaited: none is dropped; frames 1, 3, 5 come without RGB
+        for i in range(6):
+            stamps[peer.ask(cmd="publish", i=i, rgb=i % 2 == 0)["stamp"]] = i
+            assert peer.ask(cmd="wait", kind="poses", n=i + 1)["ok"]
+        # a burst, faster than the node: the latest frame wins, the others are dropped (and counted)
+        b = peer.ask(cmd="burst", n=BURST)
+        stamps.update(zip(b["stamps"], b["frames"]))
+        last = b["stamps"][-1]
+        got = peer.ask(cmd="dump")
+        end = time.monotonic() + TIMEOUT
+        while last not in [p["stamp"] for p in got["poses"]]:  # the burst's last frame is always processed
+            assert time.monotonic() < end, "the burst's last frame was never published"
+            assert peer.ask(cmd="wait", kind="poses", n=len(got["poses"]) + 1)["ok"]
+            got = peer.ask(cmd="dump")
+        assert peer.ask(cmd="wait", kind="json", n=len(got["poses"]))["ok"]
+        assert peer.ask(cmd="wait", kind="markers", n=len(got["poses"]))["ok"]
+        got = peer.ask(cmd="dump")
+        node.p.send_signal(signal.SIGINT)
+        assert node.finish() == 130
+    finally:
+        if peer is not None:
+            peer.close()
+        node.kill()
+    return got, stamps, node.lines["err"][-1]
 
 
 @needs_ros
