@@ -114,9 +114,14 @@ def apply_checkpoint_config(cfg: Config, ckpt_path: str, ckpt: dict, given: set[
     for k in MODEL_KEYS:
         if k in stored_model:
             cfg.set(k, stored_model[k])
+    differ = []
     for k in DATA_KEYS:
         if k in stored_data and k not in given:
             cfg.set(k, stored_data[k])
+        elif k in stored_data and not _same_setting(k, cfg.get(k), stored_data[k]):
+            differ.append(f"--{k} {cfg.get(k)} (checkpoint: {stored_data[k]})")
+    if differ and cfg.run.train and cfg.train.finetune:  # its weights were trained on the checkpoint's input
+        print(f"note: fine-tuning {ckpt_path} with " + ", ".join(differ) + ", as given")
 
 
 def restore_training_settings(cfg: Config, ckpt_path: str, ckpt: dict, given: set[str]) -> dict[str, str]:

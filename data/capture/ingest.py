@@ -9,7 +9,9 @@ and ``DATA_DIR/val_dataset``. Existing samples are never overwritten.
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import shutil
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -136,31 +138,52 @@ def write_sample(folder: Path, n: int, depth_m: np.ndarray, rgb: np.ndarray, cor
 
 def ingest(captures: Iterator[Capture], out: Path, split: float = 0.8, start: int | None = None,
            seed: int = 0, crop: CropBox | None = DEFAULT_CROP, colors: dict | None = None,
-           preview: bool = False) -> dict[str, int]:
-    """Crop, annotate and write every capture; return counts per split and per corners found."""
+           preview: bool = False, progress: bool = False) -> dict[str, int]:
+    """Crop, annotate and write every capture; return counts per split and per corners found.
+
+    All or nothing: samples are written to a staging folder inside ``out`` and moved into the split folders
+    only once every capture has been read, so a capture that fails half-way leaves ``out`` as it was (and a
+    rerun after fixing it does not write the first half twice).
+    """
+    from tqdm import tqdm
+
     if not 0.0 <= split <= 1.0:
         raise UserError(f"--split must be in [0, 1], got {split}")
     n = start if start is not None else highest_index(out) + 1
     counts = {SPLITS[0]: 0, SPLITS[1]: 0}
     hist = [0] * (len(COLORS) + 1)
-    for k, cap in enumerate(captures):
-        depth = np.ascontiguousarray(crop_frame(cap.depth_m, crop, cap.name))
-        rgb = np.ascontiguousarray(crop_frame(cap.rgb, crop, cap.name))
+    staging = out / f".ingest-staging-{os.getpid()}"
+    staged: list[tuple[str, int]] = []
+    try:
+        for k, cap in enumerate(tqdm(captures, desc="ingest", unit="frame", disable=not progress,
+                                     dynamic_ncols=True)):
+            depth = np.ascontiguousarray(crop_frame(cap.depth_m, crop, cap.name))
+            rgb = np.ascontiguousarray(crop_frame(cap.rgb, crop, cap.name))
 
-        def warn(color: str, count: int, _name: str = cap.name) -> None:
-            print(f"warning: {_name}: {count} {color} blobs; using the largest", file=sys.stderr)
+            def warn(color: str, count: int, _name: str = cap.name) -> None:
+                print(f"warning: {_name}: {count} {color} blobs; using the largest", file=sys.stderr)
 
-        corners = cap.labels if cap.labels is not None else annotate_rgb(rgb, colors, on_multiple=warn)
-        while is_taken(out, n):  # with --start inside an existing range: skip, never overwrite
+            corners = cap.labels if cap.labels is not None else annotate_rgb(rgb, colors, on_multiple=warn)
+            while is_taken(out, n):  # with --start inside an existing range: skip, never overwrite
+                n += 1
+            name = split_of(k, split, seed)
+            write_sample(staging / name, n, depth, rgb, corners, cap.depth_fmt)
+            if preview:
+                (staging / "preview").mkdir(parents=True, exist_ok=True)
+                write_rgb_png(staging / "preview" / f"image{n}_annotated.png", draw_preview(rgb, corners))
+            staged.append((name, n))
+            counts[name] += 1
+            hist[int(np.isfinite(corners[:, 0]).sum())] += 1
             n += 1
-        folder = out / split_of(k, split, seed)
-        write_sample(folder, n, depth, rgb, corners, cap.depth_fmt)
-        if preview:
-            (out / "preview").mkdir(parents=True, exist_ok=True)
-            write_rgb_png(out / "preview" / f"image{n}_annotated.png", draw_preview(rgb, corners))
-        counts[folder.name] += 1
-        hist[int(np.isfinite(corners[:, 0]).sum())] += 1
-        n += 1
+        for name, m in staged:  # every capture read: into place, each sample's CSV last (a CSV = a whole sample)
+            (out / name).mkdir(parents=True, exist_ok=True)
+            for suffix in (".tif", ".png", ".csv"):
+                os.replace(staging / name / f"image{m}{suffix}", out / name / f"image{m}{suffix}")
+            if preview:
+                (out / "preview").mkdir(parents=True, exist_ok=True)
+                os.replace(staging / "preview" / f"image{m}_annotated.png", out / "preview" / f"image{m}_annotated.png")
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     counts.update({f"corners_{i}": h for i, h in enumerate(hist)})
     return counts
 
@@ -197,9 +220,10 @@ def main(argv: list[str] | None = None) -> int:
             caps = iter_capture_folder(args.src, args.use_csv, crop)
         else:
             raise DatasetError(f"{args.src}: neither a ROS bag nor a folder of capture files")
-        counts = ingest(caps, args.out, args.split, args.start, args.seed, crop, colors, args.preview)
+        counts = ingest(caps, args.out, args.split, args.start, args.seed, crop, colors, args.preview,
+                        progress=sys.stderr.isatty())
     except (DatasetError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {' '.join(str(e).split())} (nothing written to {args.out})", file=sys.stderr)
         return 2
     if stats:
         print(f"bag: {stats['depth']} depth, {stats['rgb']} RGB frames; {stats['paired']} pairs within "

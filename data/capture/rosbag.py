@@ -82,18 +82,51 @@ class BagFrame:
     index: int = 0  # position among the pairs kept (before --every)
 
 
-def open_reader(path: str | Path) -> Any:
-    """An opened-ready ``rosbags`` AnyReader for a ROS 1 ``.bag`` or a ROS 2 bag folder / file."""
+def open_reader(path: str | Path) -> OpenedBag:
+    """A ROS 1 ``.bag`` or ROS 2 bag folder / file, to open with ``with``: a ``rosbags`` AnyReader inside.
+
+    A damaged or foreign file (rosbags' own errors, at opening or while reading) is a one-line DatasetError.
+    """
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: bag not found")
+    shown = path
     if path.is_file() and path.suffix in (".db3", ".mcap"):
         path = path.parent  # ROS 2 bags are folders holding metadata.yaml and the storage file
     # ROS 2 bags may lack message definitions; the default store supplies sensor_msgs.
-    return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    return OpenedBag(shown, AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)))
+
+
+def _bag_errors() -> tuple[type[Exception], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Ros1Error
+    from rosbags.rosbag2 import ReaderError as Ros2Error
+    from rosbags.serde import SerdeError
+
+    return AnyReaderError, Ros1Error, Ros2Error, SerdeError
+
+
+class OpenedBag:
+    """``with open_reader(p) as reader``: opens the reader, closes it, and names the bag in its errors."""
+
+    def __init__(self, path: Path, reader: Any):
+        self.path, self.reader = path, reader
+
+    def __enter__(self) -> Any:
+        try:
+            self.reader.open()
+        except _bag_errors() as e:
+            raise DatasetError(f"{self.path}: cannot read the bag ({' '.join(str(e).split())})") from e
+        return self.reader
+
+    def __exit__(self, _type, exc, _tb) -> bool:
+        self.reader.close()
+        if isinstance(exc, _bag_errors()):
+            raise DatasetError(f"{self.path}: cannot read the bag ({' '.join(str(exc).split())})") from exc
+        return False
 
 
 def _sensor_or_bag_time(msg: Any, bag_ns: int) -> float:

@@ -145,6 +145,18 @@ class CornerDataset(Dataset):
             raise DatasetError(f"{self.split_dir}: all {len(self.files)} samples are broken (see warnings above)")
         self.files = good
 
+    def verify(self, progress: bool = False, desc: str = "checking") -> None:
+        """Read every sample once, fully decoded; the first broken one raises its one-line DatasetError.
+
+        For a split that is read only after other work (validation after a training epoch, real rows after
+        the generated ones): the error comes before that work, not after it.
+        """
+        from tqdm import tqdm
+
+        for f in tqdm(self.files, desc=f"{desc} {self.split_dir}", unit="sample", disable=not progress,
+                      dynamic_ncols=True, leave=False):
+            self._load_files(f)
+
     def __len__(self) -> int:
         return len(self.files)
 

@@ -84,7 +84,12 @@ class FolderSource(Source):
                 raise SourceError(f"{dpath}: a colour image, not depth (name depth files imageN.tif or "
                                   f"imageN_depth.png)")
             depth = depth_to_metres(raw, dpath)
-            rgb = read_rgb(cpath, crop=None) if cpath is not None else None
+            rgb = None
+            if cpath is not None:
+                try:
+                    rgb = read_rgb(cpath, crop=None)
+                except (DatasetError, OSError) as e:  # the RGB is only for the picture: corners come from depth
+                    print(f"warning: {e}; showing depth", file=sys.stderr)
             if rgb is not None and rgb.shape[:2] != depth.shape:
                 print(f"warning: {cpath.name}: RGB {rgb.shape[:2]} differs from depth {depth.shape}; "
                       f"showing depth", file=sys.stderr)

@@ -462,6 +462,8 @@ def run(args: argparse.Namespace) -> dict:
                             subpixel=loo_column not in args.integer,  # read as the column it counts for
                             input_size=sizes.get(loo_column, 0))
                 for c, row in loo_specs]
+    for d, folder in reals:  # a broken file fails now, not after every generated row has run
+        columns[0].evaluator.dataset(folder).verify(progress=args.progress, desc=f"--real {d}:")
     warnings = [w for c in columns + loo_cols for w in c.warnings]
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
@@ -705,6 +707,9 @@ def plot_recall(report: dict, path: Path) -> None:
     atomic_write_bytes(path, buf.tobytes())
 
 
+OUTPUTS = ("generalization.md", "generalization.json", "generalization.png")
+
+
 def write_outputs(report: dict, out: Path) -> str:
     from data.files.atomic import atomic_write_bytes
 
@@ -752,6 +757,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
     ap.add_argument("--batch_size", type=int, default=1)
     ap.add_argument("--out", default="results/", help="folder for generalization.md/.json/.png")
+    ap.add_argument("--force", action="store_true", help="replace the outputs of an earlier run in --out")
     ap.add_argument("--no_progress", dest="progress", action="store_false")
     return ap
 
@@ -764,6 +770,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = argv
     try:
+        earlier = [f for f in OUTPUTS if (Path(args.out) / f).exists()]
+        if earlier and not args.force:  # checked before the work: the project's own results live in results/
+            raise BenchmarkError(f"{Path(args.out) / earlier[0]}: an earlier run's output is there; pass --force to "
+                                 f"replace it, or choose another --out")
         report = run(args)
         md = write_outputs(report, Path(args.out))
     except (BenchmarkError, CheckpointError, DatasetError, OSError, ImportError) as e:

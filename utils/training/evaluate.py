@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from data.files.atomic import atomic_write_bytes
-from data.files.errors import UserError
+from data.files.errors import DatasetError, UserError
 from data.samples.dataset import CornerDataset
 from utils.builders import data_config, load_for_inference, make_dataset, make_loader
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
@@ -35,10 +35,10 @@ def save_pictures(ds, result, out_dir: str, split: str) -> int:
                 from data.files.images import read_rgb
 
                 rgb = read_rgb(f.rgb, ds.cfg.crop)
-            except Exception as e:  # a broken RGB must not stop the pictures
-                print(f"warning: {f.rgb}: {e}; showing depth instead", file=sys.stderr)
+            except (DatasetError, OSError) as e:  # a broken RGB must not stop the pictures (e names the file)
+                print(f"warning: {e}; the third panel shows depth", file=sys.stderr)
                 rgb = None
-        if rgb is None and not warned:
+        if rgb is None and not warned and f.rgb is None:
             print(f"warning: no RGB image for {f.name} (and maybe others) in {ds.split_dir}; "
                   f"the third panel shows depth", file=sys.stderr)
             warned = True

@@ -27,7 +27,7 @@ from utils.builders import (
     restore_training_settings,
 )
 from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, save_checkpoint
-from utils.config import Config
+from utils.config import Config, ConfigError
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line, precisions
 from utils.runtime import emulated_bf16_warning, memory_format, needs_grad_scaler, pick_device, resolve_precision
@@ -273,6 +273,14 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     """
     t_start = time.time()  # --time_limit counts the datasets' and model's setup too, not only the epochs
     ckpt, origin = None, {}
+    if cfg.train.finetune and not cfg.run.ckpt:
+        raise ConfigError("--finetune True needs --ckpt (the checkpoint whose weights it starts from)")
+    if cfg.train.finetune:
+        best = Path(cfg.train.ckpt_dir) / "best_ckpt" / "model.pth"
+        if best.exists() and best.resolve() == Path(cfg.run.ckpt).resolve():
+            raise ConfigError(f"fine-tuning {cfg.run.ckpt} would write this run's best checkpoint over it "
+                              f"(--ckpt_dir {cfg.train.ckpt_dir}); pass --ckpt_dir for this run, e.g. "
+                              f"--ckpt_dir checkpoints/mine")
     if cfg.run.ckpt:
         ckpt = read_checkpoint(cfg.run.ckpt)
         apply_checkpoint_config(cfg, cfg.run.ckpt, ckpt, given)
@@ -289,6 +297,8 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     seed_everything(cfg.train.seed)
     train_ds = make_dataset(cfg, "train", train=True)
     val_ds = make_dataset(cfg, "val", train=False)
+    if not cfg.data.skip_bad:  # (--skip_bad read them all already) a broken file fails now, not after an epoch
+        val_ds.verify(progress=show_progress and len(val_ds) > 200, desc="checking")
     model = model_from_config(cfg)
     if cfg.model.pretrained and ckpt is None:
         missing = load_pretrained_file(model, cfg.model.pretrained)

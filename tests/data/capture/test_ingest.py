@@ -206,6 +206,39 @@ def test_ingest_errors(tmp_path, capsys):
     assert ingest.main([str(path), "--out", str(tmp_path / "d")]) == 2
     assert "RGB topic" in capsys.readouterr().err
     assert ingest.main([str(path), "--out", str(tmp_path / "d"), "--split", "2"]) == 2
+    capsys.readouterr()
+    # a damaged or foreign bag: one line naming it, no traceback
+    whole = tmp_path / "whole.bag"
+    write_bag(whole, 1, [(SW_DEPTH_TOPIC, 1.0, np.zeros((480, 640), np.uint16), "16UC1")])
+    cut, fake = tmp_path / "cut.bag", tmp_path / "fake.bag"
+    cut.write_bytes(whole.read_bytes()[:-200])
+    fake.write_text("not a bag\n")
+    for bad in (cut, fake):
+        assert ingest.main([str(bad), "--out", str(tmp_path / "d")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {bad}: cannot read the bag (") and err.count("\n") == 1, err
+    assert not (tmp_path / "d").exists()
+
+
+def test_ingest_is_all_or_nothing(tmp_path, capsys):
+    """A capture that fails half-way leaves the dataset as it was; the fixed rerun writes each sample once."""
+    src = tmp_path / "captures"
+    src.mkdir()
+    for i in range(4):
+        rgb, depth, _ = frame(i)
+        write_rgb_png(src / f"image{i}_rgb.png", rgb)
+        write_depth_tif(src / f"image{i}_depth.png", depth, fmt="float")
+    good = (src / "image2_depth.png").read_bytes()
+    (src / "image2_depth.png").write_bytes(good[:300])
+    out = tmp_path / "data"
+    assert ingest.main([str(src), "--out", str(out), "--preview"]) == 2
+    err = capsys.readouterr().err
+    assert "image2_depth.png" in err and err.rstrip().endswith(f"(nothing written to {out})"), err
+    assert not [p for p in out.rglob("*") if p.is_file()]  # not even the first two samples
+    (src / "image2_depth.png").write_bytes(good)
+    assert ingest.main([str(src), "--out", str(out), "--preview"]) == 0
+    assert sorted(samples(out)) == [0, 1, 2, 3] and len(list(out.glob("preview/*.png"))) == 4
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []  # no staging folder left
 
 
 # --- capture ---------------------------------------------------------------------

@@ -160,6 +160,16 @@ def test_folder_source_dataset_layout(tmp_path):
     assert len(list(sources.open_source(str(tmp_path / "val_dataset")))) == 1
 
 
+def test_folder_source_a_broken_rgb_is_a_warning_and_a_frame_without_it(tmp_path, capsys):
+    write_dataset(tmp_path, n_train=0, n_val=2)
+    png = tmp_path / "val_dataset" / "image0.png"
+    png.write_bytes(png.read_bytes()[:200])
+    frames = list(sources.open_source(str(tmp_path)))
+    assert [f.rgb is None for f in frames] == [True, False]  # the frame is kept, its depth read
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"warning: {png}: ") and err[0].endswith("; showing depth"), err
+
+
 def test_folder_source_depth_images_in_natural_order(tmp_path):
     for i in (10, 2, 1):
         write_depth_tif(tmp_path / f"image{i}_depth.tif", np.full(FRAME_SHAPE, 0.5 + i / 100, np.float32))

@@ -248,8 +248,8 @@ def test_quick_run_two_columns_loo_real_and_reference(tmp_path, capsys, tiny_dat
     assert all(len(r["results"][lab]["image_recall"]) == r["images"] for r in gen_rows for lab in ("old", "new"))
     assert f"| median recall change vs `old` (points; 95% interval, paired bootstrap over each row's images) | - | " \
            f"{mc['change']:+.1f} ({mc['low']:+.1f} to {mc['high']:+.1f}) |" in md
-    # a second run generates nothing
-    assert gb.main(args) == 0
+    # a second run generates nothing (and replaces the first's outputs only with --force)
+    assert gb.main([*args, "--force"]) == 0
     assert json.loads((out / "generalization.json").read_text())["rows_generated_now"] == 0
 
 
@@ -262,7 +262,7 @@ def _error(args: list[str], capsys) -> str:
     return lines[0]
 
 
-def test_bad_input_gives_one_line_errors(tmp_path, capsys):
+def test_bad_input_gives_one_line_errors(tmp_path, capsys, tiny_dataset):
     ck = tiny_ckpt(tmp_path / "a.pth", 1)
     base = ["--quick", "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "o"), "--no_progress"]
     missing = tmp_path / "nope.pth"
@@ -287,7 +287,21 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
     trunc = tmp_path / "trunc.pth"
     trunc.write_bytes(ck.read_bytes()[:3000])
     assert str(trunc) in _error(["--ckpt", str(trunc), *base], capsys)
+    # a broken file of a --real folder fails before the generated rows, not after them
+    broken = tiny_dataset(0, 3, seed=25) / "val_dataset"
+    tif = sorted(broken.glob("image*.tif"))[1]
+    tif.write_bytes(tif.read_bytes()[:500])
+    assert str(tif) in _error(["--ckpt", str(ck), "--real", str(broken), *base], capsys)
     assert not (tmp_path / "c").exists()  # nothing generated before the input was checked
+    # an earlier run's outputs are kept unless --force (checked before any work)
+    done = tmp_path / "done"
+    done.mkdir()
+    (done / "generalization.json").write_text("{}")
+    msg = _error(["--ckpt", str(ck), "--quick", "--cache", str(tmp_path / "c"), "--out", str(done), "--no_progress"],
+                 capsys)
+    assert msg == (f"error: {done / 'generalization.json'}: an earlier run's output is there; pass --force to replace "
+                   f"it, or choose another --out")
+    assert (done / "generalization.json").read_text() == "{}" and not (tmp_path / "c").exists()
 
 
 def test_loo_spec_parsing():

@@ -134,3 +134,48 @@ def test_abbreviated_flags_are_refused_and_given_is_exact(capsys):
             parse_config(argv)
     _, given = parse_config(["--input_size=256", "--debug", "--data_dir=--x", "--features", "32"])
     assert given == {"input_size", "debug", "data_dir", "features"}
+
+
+def test_finetune_needs_a_checkpoint():
+    cfg, given = parse_config(["--finetune", "True", "--data_dir", "nowhere"])
+    with pytest.raises(ConfigError, match=r"^--finetune True needs --ckpt "):
+        fit(cfg, given, show_progress=False)
+
+
+def test_finetune_refuses_to_write_over_the_checkpoint_it_starts_from(runs):
+    root, data = runs
+    best = root / "full" / "best_ckpt" / "model.pth"
+    before = best.read_bytes()
+    cfg, given = parse_config(["--ckpt", str(best), "--finetune", "True", "--data_dir", str(data),
+                               "--ckpt_dir", str(root / "full" / "." / ""), "--log_dir", "", "--num_epochs", "1"])
+    with pytest.raises(ConfigError, match=r"would write this run's best checkpoint over it .*pass --ckpt_dir"):
+        fit(cfg, given, show_progress=False)
+    assert best.read_bytes() == before and not list(best.parent.glob("model.prev*"))
+
+
+def test_finetune_with_other_preprocessing_given_says_so(runs, capsys, tmp_path):
+    root, data = runs
+    best = root / "full" / "best_ckpt" / "model.pth"
+    cfg, given = parse_config(["--ckpt", str(best), "--finetune", "True", "--data_dir", str(data),
+                               "--ckpt_dir", str(tmp_path / "mine"), "--log_dir", "", "--log_images", "False",
+                               "--depth_norm", "max", "--num_epochs", "1", "--max_samples", "2", "--batch_size", "2"])
+    capsys.readouterr()
+    fit(cfg, given, show_progress=False)
+    out = capsys.readouterr().out
+    assert f"note: fine-tuning {best} with --depth_norm max (checkpoint: height), as given" in out, out
+    assert f"fine-tuning from the weights of {best} with a fresh optimizer" in out
+    assert read_checkpoint(tmp_path / "mine" / "best_ckpt" / "model.pth")["data_config"]["depth_norm"] == "max"
+
+
+def test_a_broken_validation_file_fails_before_the_first_epoch(runs, tmp_path, capsys):
+    from data.files.errors import DatasetError
+
+    root, data = runs
+    bad = tmp_path / "data"
+    shutil.copytree(data, bad)
+    tif = sorted((bad / "val_dataset").glob("image*.tif"))[0]  # within --max_samples 3
+    tif.write_bytes(tif.read_bytes()[:400])
+    cfg, given = parse_config(_train_args(bad, tmp_path / "ck"))
+    with pytest.raises(DatasetError, match=str(tif)):
+        fit(cfg, given, show_progress=False)
+    assert "training on" not in capsys.readouterr().out and not list(tmp_path.glob("ck/*.pth"))

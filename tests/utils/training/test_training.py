@@ -140,6 +140,20 @@ def test_pictures_without_rgb_warn_not_crash(tiny_dataset, tmp_path, capsys):
     assert len(list((tmp_path / "o").glob("*.png"))) == 2
 
 
+def test_a_broken_rgb_warns_once_and_the_pictures_show_depth(tiny_dataset, tmp_path, capsys):
+    data = tiny_dataset(2, 2, seed=15)
+    assert cli.main(["--data_dir", str(data), "--num_epochs", "1", "--ckpt_dir", str(tmp_path / "ck"), *TINY]) == 0
+    png = data / "val_dataset" / "image1.png"
+    png.write_bytes(png.read_bytes()[:200])
+    capsys.readouterr()
+    rc = cli.main(["--train", "False", "--ckpt", str(tmp_path / "ck" / "best_ckpt" / "model.pth"),
+                   "--data_dir", str(data), "--save_imgs", "True", "--output_dir", str(tmp_path / "o")])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning")]
+    assert rc == 0 and len(list((tmp_path / "o").glob("*.png"))) == 2
+    assert len(err) == 1 and err[0].startswith(f"warning: {png}: ") and err[0].count(str(png)) == 1, err
+    assert err[0].endswith("; the third panel shows depth"), err
+
+
 def _error(args: list[str], capsys) -> str:
     rc = cli.main(args)
     err = capsys.readouterr().err
