@@ -196,6 +196,23 @@ def test_bad_checkpoint_is_named(tmp_path, good_ckpt, kind, capsys):
     assert rc == 2 and len(err) == 1 and err[0].startswith("error: ") and str(path) in err[0], err
 
 
+def test_a_file_that_is_no_checkpoint_is_named_for_what_it_is(tmp_path):
+    from data.files.images import write_rgb_png
+
+    write_rgb_png(tmp_path / "image4.png", np.zeros((4, 4, 3), np.uint8))
+    (tmp_path / "image6.csv").write_text("red,1,2\n")
+    np.save(tmp_path / "a.npy", np.zeros(3))
+    (tmp_path / "m.onnx").write_bytes(b"\x08\x08\x12\x07pytorch")
+    want = {"image4.png": "it is a PNG image", "image6.csv": "it is a text file", "a.npy": "it is a numpy .npy array",
+            "m.onnx": "it looks like an ONNX model: give it with --backend onnx --onnx FILE"}
+    for name, kind in want.items():
+        with pytest.raises(CheckpointError) as e:
+            read_checkpoint(tmp_path / name)
+        assert str(e.value) == f"{tmp_path / name}: not a PyTorch checkpoint ({kind})"
+    with pytest.raises(CheckpointError, match=r": a folder, not a checkpoint file \(e\.g\. .*best_ckpt/model\.pth\)$"):
+        read_checkpoint(tmp_path)
+
+
 def test_config_mismatch_names_the_setting(good_ckpt):
     from utils.builders import load_for_inference
 

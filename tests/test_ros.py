@@ -88,6 +88,38 @@ def test_frame_slot_latest_wins_and_counts_drops():
     assert got == ["late"] and slot.dropped == 4
 
 
+def test_the_first_frame_after_a_wait_is_called_the_first():
+    """A node that warned 'no depth image yet' says 'first depth image' when one comes; a stalled camera, 'again'."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from tests.helpers.bags import make_msg
+    from utils.live.ros_node import RosSource
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    log: list[str] = []
+    src = RosSource("rospy", camera_timeout=1e-6, rgb_topic="none", log=log.append)
+    src.client = object()  # started: no ROS needed for what follows
+    msg = make_msg(ts, 2, 1.5, np.full((4, 4), 800, np.uint16), "16UC1")
+    script = iter([None, msg, None, msg])
+
+    def take(_timeout):
+        item = next(script)
+        if item is not None:
+            src.slot.received += 1
+            src.slot.last_put = 0.0  # long ago: the next empty take warns at once
+        return item
+
+    src.slot.take = take
+    frames = src.__iter__()
+    next(frames)
+    next(frames)
+    said = [ln for ln in log if not ln.startswith("warning: no camera_info")]
+    assert [ln.split(" on ")[0] for ln in said] == ["warning: no depth image yet", "first depth image",
+                                                   "warning: no new depth image", "depth images"], said
+    assert said[1] == "first depth image on /camera/depth_registered/image_raw"
+    assert said[3] == "depth images on /camera/depth_registered/image_raw again"
+
+
 # --- processes ------------------------------------------------------------------------------
 def _proc_net_addr(a: str) -> str:
     """``0100007F:1F90`` (an IPv4 address of /proc/net/tcp, little-endian hex) -> ``127.0.0.1:8080``; IPv6 as is."""

@@ -23,6 +23,7 @@ from utils.config import (  # noqa: F401 (NOT_RESTORED is also read from here)
     PATH_KEYS,
     Config,
     ConfigError,
+    DataSettings,
     check_stored_keys,
     stored_flags,
     validate_config,
@@ -44,8 +45,10 @@ def data_config(cfg: Config, train: bool) -> DataConfig:
 def split_dir(cfg: Config, split: str) -> Path:
     root = Path(cfg.data.data_dir)
     if not root.is_dir():
-        raise DatasetError(f"{root}: data folder not found (generate one with `bash data/get_dataset.sh` "
-                           f"or pass --data_dir)")
+        default = root == Path(DataSettings().data_dir)  # the default dataset, not yet generated
+        raise DatasetError(f"{root}: data folder not found ("
+                           + ("generate it with `bash data/get_dataset.sh` or pass --data_dir)" if default
+                              else "check --data_dir)"))
     d = root / f"{split}_dataset"
     if not d.is_dir():
         raise DatasetError(f"{d}: split folder not found (expected {root}/train_dataset and {root}/val_dataset)")

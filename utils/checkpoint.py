@@ -28,13 +28,34 @@ def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _looks_like(head: bytes) -> str:
+    """What a file that is not a checkpoint seems to be, from its first bytes, for the error message."""
+    for magic, kind in ((b"\x89PNG", "a PNG image"), (b"II*\x00", "a TIFF image"), (b"MM\x00*", "a TIFF image"),
+                        (b"\xff\xd8", "a JPEG image"), (b"\x93NUMPY", "a numpy .npy array"),
+                        (b"#ROSBAG", "a ROS bag")):
+        if head.startswith(magic):
+            return f"it is {kind}"
+    if head[:1] == b"\x08" and head[2:3] == b"\x12":  # protobuf: ir_version, then producer_name
+        return "it looks like an ONNX model: give it with --backend onnx --onnx FILE"
+    if head and all(32 <= b < 127 or b in (9, 10, 13) for b in head):
+        return "it is a text file"
+    return "neither a zip archive nor a pickle"
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """Load a checkpoint file on the CPU with ``weights_only=True``; clear errors otherwise."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: a folder, not a checkpoint file (e.g. {path / 'best_ckpt' / 'model.pth'})")
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path}: checkpoint is empty")
+    with open(path, "rb") as f:
+        head = f.read(8)
+    # torch.save writes a zip archive (PK); its legacy format, a pickle (protocol byte 0x80)
+    if not head.startswith((b"PK", b"\x80")):
+        raise CheckpointError(f"{path}: not a PyTorch checkpoint ({_looks_like(head)})")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import re
 import sys
 from collections.abc import Callable
@@ -275,8 +276,9 @@ def annotate_folder(src: Path, out: Path, colors: dict | None = None, preview: b
 
         corners = annotate_rgb(rgb, colors, on_multiple=warn)
         write_corners_csv(csv_path, corners)
-        if preview:
-            write_rgb_png(out / f"{stem}_annotated.png", draw_preview(rgb, corners))
+        if preview:  # a folder of its own: beside the samples, a preview would be taken for an unlabelled image
+            (out / "preview").mkdir(exist_ok=True)
+            write_rgb_png(out / "preview" / f"{stem}_annotated.png", draw_preview(rgb, corners))
         hist[int(np.isfinite(corners[:, 0]).sum())] += 1
     done = sum(hist)
     log(f"annotated {done} image(s), skipped {skipped}; corners found: "
@@ -289,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m data.capture.annotate", description=__doc__.split("\n")[0])
     ap.add_argument("src", type=Path, nargs="?", help="folder of imageN.png or imageN_rgb.png files")
     ap.add_argument("--out", type=Path, default=None, help="where to write imageN.csv (default: SRC)")
-    ap.add_argument("--preview", action="store_true", help="also write imageN_annotated.png")
+    ap.add_argument("--preview", action="store_true", help="also write preview/imageN_annotated.png")
     ap.add_argument("--force", action="store_true", help="overwrite existing CSV files")
     ap.add_argument("--colors", type=Path, default=None, help="JSON colour table replacing DEFAULT_COLORS")
     ap.add_argument("--crop", default=str(DEFAULT_CROP),
@@ -297,7 +299,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--print-colors", action="store_true", help="print the default colour table as JSON and exit")
     args = ap.parse_args(argv)
     if args.print_colors:
-        print(json.dumps(DEFAULT_COLORS, indent=1))
+        try:
+            print(json.dumps(DEFAULT_COLORS, indent=1), flush=True)
+        except BrokenPipeError:  # `... | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
         return 0
     if args.src is None:
         ap.error("SRC is required")

@@ -166,7 +166,8 @@ class RosSource(Source):
                     last_warn, stalled_since = now, stalled_since or now
                 continue
             if stalled_since is not None:
-                self.log(f"depth images on {self.depth_topic} again")
+                self.log(f"depth images on {self.depth_topic} again" if i else
+                         f"first depth image on {self.depth_topic}")
                 stalled_since = None
             t = stamp_seconds(dmsg.header.stamp)
             depth = depth_to_metres(decode_image(dmsg), self.depth_topic)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from data.files.atomic import remove_stale_temps
+from data.files.layout import natural_key
 from utils.builders import (
     apply_checkpoint_config,
     check_sizes,
@@ -340,6 +341,10 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     writer = CheckpointWriter(cfg.train.ckpt_dir, keep_ckpts)
     if ckpt is not None and not cfg.train.finetune:
         writer.adopt(cfg.run.ckpt, start)
+    elif dctx.is_main and (others := sorted(writer.dir.glob("hg_ckpt_*.pth"), key=lambda p: natural_key(p.name))):
+        print(f"note: {writer.dir} holds {len(others)} checkpoint(s) of another run ({others[0].name} .. "
+              f"{others[-1].name}); this run writes beside them, a file of the same name kept aside as .prevN "
+              f"(use a new --ckpt_dir to keep runs apart)")
     tb = TensorBoard(cfg.train.log_dir, enabled=bool(cfg.train.log_dir) and dctx.is_main)
     shuffle_gen = torch.Generator()
     dist_sampler = ddp.train_sampler(train_ds, dctx, cfg.train.seed)
@@ -392,7 +397,7 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
             payload = make_payload(epoch, model, optimizer, scheduler, scaler, cfg, tm["loss"], best, history)
             path = writer.save_epoch(payload, improved) if dctx.is_main else None
             if improved and dctx.is_main:
-                print(f"saved {path} and best_ckpt/model.pth (val score {score:.3f})")
+                print(f"saved {path} and {writer.dir / 'best_ckpt' / 'model.pth'} (val score {score:.3f})")
             if tb.error is not None:  # stop rather than train on without logs; this epoch is saved
                 raise OSError(f"TensorBoard logging to {cfg.train.log_dir} failed at epoch {epoch} ({tb.error}); "
                               f"stopped after saving {path}; resume with --ckpt {path}")

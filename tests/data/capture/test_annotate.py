@@ -216,7 +216,8 @@ def test_cli_full_frames_force_preview(tmp_path, capsys):
     np.testing.assert_allclose(pts, labels, atol=0.01)
     _, pts = read_corners_csv(tmp_path / "image1.csv")
     np.testing.assert_allclose(pts, crop_labels, atol=0.01)
-    assert (tmp_path / "image0_annotated.png").is_file()
+    assert (tmp_path / "preview" / "image0_annotated.png").is_file()  # not beside the samples: no unlabelled image
+    assert not list(tmp_path.glob("*_annotated.png"))
     # A second run does not overwrite without --force.
     write_corners_csv(tmp_path / "image1.csv", np.full((4, 2), np.nan))
     assert annotate.main([str(tmp_path)]) == 0
@@ -278,3 +279,12 @@ def test_printed_table_round_trips(tmp_path, capsys):
                                  for k, v in DEFAULT_COLORS.items()}
     assert annotate.main([str(tmp_path), "--colors", str(path)]) == 0
     assert np.isfinite(read_corners_csv(tmp_path / "image3.csv")[1][0]).all()
+
+
+def test_print_colors_into_a_closed_pipe_is_quiet():
+    import subprocess
+    import sys
+
+    r = subprocess.run(f"{sys.executable} -m data.capture.annotate --print-colors | head -1", shell=True,
+                       capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[3])
+    assert r.returncode == 0 and r.stdout.strip() == "{" and r.stderr == "", r.stderr

@@ -179,3 +179,18 @@ def test_a_broken_validation_file_fails_before_the_first_epoch(runs, tmp_path, c
     with pytest.raises(DatasetError, match=str(tif)):
         fit(cfg, given, show_progress=False)
     assert "training on" not in capsys.readouterr().out and not list(tmp_path.glob("ck/*.pth"))
+
+
+def test_a_new_run_beside_another_runs_checkpoints_says_so(runs, tmp_path, capsys):
+    root, data = runs
+    other = tmp_path / "other"
+    shutil.copytree(root / "full", other)
+    cfg, given = parse_config(["--ckpt", str(root / "full" / "best_ckpt" / "model.pth"), "--finetune", "True",
+                               "--data_dir", str(data), "--ckpt_dir", str(other), "--log_dir", "",
+                               "--log_images", "False", "--num_epochs", "1", "--max_samples", "2", "--batch_size", "2"])
+    capsys.readouterr()
+    fit(cfg, given, show_progress=False)
+    out = capsys.readouterr().out
+    assert (f"note: {other} holds 2 checkpoint(s) of another run (hg_ckpt_0.pth .. hg_ckpt_1.pth); this run writes "
+            f"beside them") in out, out
+    assert (other / "hg_ckpt_0.prev1.pth").is_file() or list(other.glob("hg_ckpt_0.prev*.pth"))

@@ -164,9 +164,16 @@ def _error(args: list[str], capsys) -> str:
     return lines[0]
 
 
+def test_the_default_data_folder_missing_says_how_to_make_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # no data/ here
+    assert _error(TINY, capsys) == ("error: data: data folder not found (generate it with `bash data/get_dataset.sh` "
+                                    "or pass --data_dir)")
+
+
 def test_cli_errors_are_one_clear_line(tiny_dataset, tmp_path, capsys):
     missing = tmp_path / "nope"
-    assert str(missing) in _error(["--data_dir", str(missing), *TINY], capsys)
+    msg = _error(["--data_dir", str(missing), *TINY], capsys)
+    assert msg == f"error: {missing}: data folder not found (check --data_dir)"
     data = tiny_dataset(2, 1, seed=15)
     (tmp_path / "empty" / "train_dataset").mkdir(parents=True)
     (tmp_path / "empty" / "val_dataset").mkdir()
