@@ -255,15 +255,17 @@ def find_rgb_images(src: Path) -> list[tuple[str, Path]]:
 
 def annotate_folder(src: Path, out: Path, colors: dict | None = None, preview: bool = False,
                     force: bool = False, crop: CropBox | None = DEFAULT_CROP,
-                    log: Callable[[str], None] = print) -> list[int]:
+                    log: Callable[[str], None] = print, progress: bool = False) -> list[int]:
     """Annotate every RGB image in ``src`` into ``out``; return counts of images with 0..4 corners."""
+    from tqdm import tqdm
+
     images = find_rgb_images(src)
     if not images:
         raise DatasetError(f"{src}: no imageN.png or imageN_rgb.png files")
     out.mkdir(parents=True, exist_ok=True)
     hist = [0] * (len(COLORS) + 1)
     skipped = 0
-    for stem, path in images:
+    for stem, path in tqdm(images, desc="annotate", unit="image", disable=not progress, dynamic_ncols=True):
         csv_path = out / f"{stem}.csv"
         if csv_path.exists() and not force:
             log(f"{csv_path}: exists, skipped (use --force to overwrite)")
@@ -311,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
         colors = load_colors(args.colors) if args.colors else None
         if not args.src.is_dir():
             raise DatasetError(f"{args.src}: not a folder")
-        annotate_folder(args.src, args.out or args.src, colors, args.preview, args.force, crop)
+        annotate_folder(args.src, args.out or args.src, colors, args.preview, args.force, crop,
+                        progress=sys.stderr.isatty())
     except (DatasetError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

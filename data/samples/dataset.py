@@ -127,8 +127,11 @@ class CornerDataset(Dataset):
 
     def _drop_bad(self) -> None:
         """Read every sample once; drop the broken ones with one warning line each, then say how many."""
+        from tqdm import tqdm
+
         good = []
-        for f in self.files:
+        for f in tqdm(self.files, desc=f"checking {self.split_dir}", unit="sample", leave=False, dynamic_ncols=True,
+                      disable=len(self.files) < 200 or not sys.stderr.isatty()):
             try:
                 self._check_present(f)
                 # Fully decoded, not just the headers: a truncated file must fail here, not hours later.

@@ -53,7 +53,7 @@ def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: b
     if verify:  # before the export's work, not after it
         require("onnxruntime",
                 "the check of the export against torch (python -m utils.live.export; --no_verify skips it)")
-    from utils.live.inference import load_checkpoint_model
+    from utils.live.inference import load_checkpoint_model, weights_fingerprint
 
     model, spec = load_checkpoint_model(ckpt, input_size)
     net = LastHeatmap(model).eval()
@@ -68,7 +68,7 @@ def export_onnx(ckpt: str | Path, out: str | Path, opset: int = OPSET, verify: b
     proto = onnx.load_from_string(buf.getvalue())
     meta = {"crop": str(spec.crop) if spec.crop is not None else "none", "input_size": str(spec.input_size),
             "channels": spec.channels, "depth": str(spec.depth), "depth_norm": spec.depth_norm,
-            "source_checkpoint": Path(ckpt).name}
+            "source_checkpoint": str(ckpt), "weights_sha256": weights_fingerprint(model)}
     for k, v in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, v

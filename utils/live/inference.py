@@ -191,8 +191,25 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
     return run
 
 
-def onnx_network(path: str | Path, spec: InputSpec, threads: int = 0) -> Network:
-    """Callable running an exported model with onnxruntime; its input must fit ``spec``."""
+def weights_fingerprint(model: torch.nn.Module) -> str:
+    """SHA-256 of a model's parameters and buffers (names, shapes, float32 values): which weights an ONNX
+    export was made from, whatever file or precision they were stored in since."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        t = t.detach().cpu()
+        h.update(f"{name}:{tuple(t.shape)}:".encode())
+        h.update((t.float() if t.is_floating_point() else t).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def onnx_network(path: str | Path, spec: InputSpec, threads: int = 0, weights: str | None = None,
+                 ckpt: str | Path | None = None) -> Network:
+    """Callable running an exported model with onnxruntime; its input must fit ``spec``.
+
+    ``weights`` (a :func:`weights_fingerprint`): the checkpoint's weights, refused when the export records others.
+    """
     from utils.optional import require
 
     ort = require("onnxruntime", "--backend onnx")
@@ -213,6 +230,10 @@ def onnx_network(path: str | Path, spec: InputSpec, threads: int = 0) -> Network
         raise DatasetError(f"{path}: ONNX input is {inp.shape}, but the checkpoint's preprocessing gives "
                            f"[batch, {', '.join(map(str, want))}]; export it from this checkpoint "
                            f"(python -m utils.live.export, with the same --input_size)")
+    meta = sess.get_modelmeta().custom_metadata_map
+    if weights is not None and meta.get("weights_sha256", weights) != weights:  # exports before it have none
+        raise DatasetError(f"{path}: exported from other weights ({meta.get('source_checkpoint', '?')}) than "
+                           f"{ckpt or 'the checkpoint'}; export it from this checkpoint (python -m utils.live.export)")
     name, out_name = inp.name, sess.get_outputs()[0].name
 
     def run(x: torch.Tensor) -> torch.Tensor:
@@ -295,11 +316,11 @@ class CornerDetector:
                 raise UserError("--backend onnx needs --onnx MODEL.onnx (python -m utils.live.export makes one)")
             if precision not in ("auto", "fp32"):
                 raise UserError(f"--precision {precision} applies to --backend torch; the ONNX model runs in fp32")
-            net = onnx_network(onnx_path, spec)
+            net = onnx_network(onnx_path, spec, weights=weights_fingerprint(model), ckpt=ckpt)
             dev = torch.device("cpu")
         else:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
-        return cls(spec, net, device=dev, name=Path(ckpt).name, **kw)
+        return cls(spec, net, device=dev, name=str(ckpt), **kw)  # the path as given: two model.pth tell apart
 
     def peaks(self, heat: torch.Tensor, geom: Letterbox, shape: tuple[int, int] | None = None
               ) -> tuple[np.ndarray, np.ndarray]:

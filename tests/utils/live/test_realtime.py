@@ -403,6 +403,15 @@ def test_onnx_backend_refuses_a_mismatched_model(tmp_path, onnx_model):
     assert realtime.main(["--ckpt", str(other), "--source", str(tmp_path), "--backend", "onnx"]) == 2
 
 
+def test_onnx_backend_refuses_an_export_of_other_weights(tmp_path, tiny_ckpt, onnx_model):
+    other = tiny_checkpoint(tmp_path / "other.pth", seed=7)  # same architecture and input, other weights
+    with pytest.raises(DatasetError, match=rf"exported from other weights \({re.escape(str(tiny_ckpt))}\) than "
+                                           rf"{re.escape(str(other))}; export it from this checkpoint"):
+        CornerDetector.from_checkpoint(other, backend="onnx", onnx_path=onnx_model)
+    det = CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx_model)  # its own: accepted
+    assert det.name == str(tiny_ckpt)
+
+
 def test_bf16_precision_runs_close_to_fp32(tiny_ckpt, device):
     from utils.runtime import cpu_has_fast_bf16
 
