@@ -196,6 +196,14 @@ def test_bad_checkpoint_is_named(tmp_path, good_ckpt, kind, capsys):
     assert rc == 2 and len(err) == 1 and err[0].startswith("error: ") and str(path) in err[0], err
 
 
+def test_a_legacy_format_checkpoint_still_loads(tmp_path, good_ckpt):
+    payload = read_checkpoint(good_ckpt[0])
+    old = tmp_path / "legacy.pth"
+    torch.save(payload, old, _use_new_zipfile_serialization=False)  # a pickle, not a zip archive
+    assert old.read_bytes()[:1] == b"\x80"
+    assert read_checkpoint(old)["model_config"] == payload["model_config"]
+
+
 def test_a_file_that_is_no_checkpoint_is_named_for_what_it_is(tmp_path):
     from data.files.images import write_rgb_png
 
@@ -204,7 +212,8 @@ def test_a_file_that_is_no_checkpoint_is_named_for_what_it_is(tmp_path):
     np.save(tmp_path / "a.npy", np.zeros(3))
     (tmp_path / "m.onnx").write_bytes(b"\x08\x08\x12\x07pytorch")
     want = {"image4.png": "it is a PNG image", "image6.csv": "it is a text file", "a.npy": "it is a numpy .npy array",
-            "m.onnx": "it looks like an ONNX model: give it with --backend onnx --onnx FILE"}
+            "m.onnx": "it looks like an ONNX export: realtime.py runs one with --backend onnx --onnx FILE "
+                      "beside --ckpt"}
     for name, kind in want.items():
         with pytest.raises(CheckpointError) as e:
             read_checkpoint(tmp_path / name)

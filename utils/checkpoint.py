@@ -36,7 +36,7 @@ def _looks_like(head: bytes) -> str:
         if head.startswith(magic):
             return f"it is {kind}"
     if head[:1] == b"\x08" and head[2:3] == b"\x12":  # protobuf: ir_version, then producer_name
-        return "it looks like an ONNX model: give it with --backend onnx --onnx FILE"
+        return "it looks like an ONNX export: realtime.py runs one with --backend onnx --onnx FILE beside --ckpt"
     if head and all(32 <= b < 127 or b in (9, 10, 13) for b in head):
         return "it is a text file"
     return "neither a zip archive nor a pickle"

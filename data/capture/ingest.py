@@ -9,10 +9,12 @@ and ``DATA_DIR/val_dataset``. Existing samples are never overwritten.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import shutil
 import sys
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -136,14 +138,49 @@ def write_sample(folder: Path, n: int, depth_m: np.ndarray, rgb: np.ndarray, cor
     write_corners_csv(folder / f"image{n}.csv", corners)
 
 
+STAGING_PREFIX = ".ingest-staging-"  # + PID + random; a dot-folder, which no loader reads
+
+
+def _remove_stale_staging(folder: Path) -> None:
+    """Staging folders of ingests that were killed (their PID is gone): never finished, so never data."""
+    for d in folder.glob(f"{STAGING_PREFIX}*"):
+        pid = d.name[len(STAGING_PREFIX):].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _claim(src: Path, dst: Path) -> None:
+    """Put ``src`` at ``dst`` only if ``dst`` does not exist (a hard link refuses an existing name, so a sample
+    another ingest wrote meanwhile is never replaced); FileExistsError otherwise."""
+    try:
+        os.link(src, dst)
+    except FileExistsError:
+        raise
+    except OSError:  # a filesystem without hard links: check, then copy (a small window, as before staging)
+        if dst.exists():
+            raise FileExistsError(dst) from None
+        shutil.copy2(src, dst)
+
+
 def ingest(captures: Iterator[Capture], out: Path, split: float = 0.8, start: int | None = None,
            seed: int = 0, crop: CropBox | None = DEFAULT_CROP, colors: dict | None = None,
            preview: bool = False, progress: bool = False) -> dict[str, int]:
     """Crop, annotate and write every capture; return counts per split and per corners found.
 
-    All or nothing: samples are written to a staging folder inside ``out`` and moved into the split folders
-    only once every capture has been read, so a capture that fails half-way leaves ``out`` as it was (and a
-    rerun after fixing it does not write the first half twice).
+    All or nothing: samples are written to a staging folder inside each split folder, and put in place only
+    once every capture has been read: depth and RGB files first, then the CSVs (a CSV makes a sample). A
+    capture that fails, or an interrupt, removes what was put in place, so ``out`` is left as it was, and a
+    rerun after fixing the input writes each sample once. A number another process took meanwhile is skipped.
     """
     from tqdm import tqdm
 
@@ -152,9 +189,16 @@ def ingest(captures: Iterator[Capture], out: Path, split: float = 0.8, start: in
     n = start if start is not None else highest_index(out) + 1
     counts = {SPLITS[0]: 0, SPLITS[1]: 0}
     hist = [0] * (len(COLORS) + 1)
-    staging = out / f".ingest-staging-{os.getpid()}"
+    made = [d for d in (out, *(out / s for s in SPLITS), out / "preview") if not d.exists()]  # removed on failure
+    stages: dict[str, Path] = {}
     staged: list[tuple[str, int]] = []
+    placed: list[Path] = []
+    ok = False
     try:
+        for name in SPLITS:
+            (out / name).mkdir(parents=True, exist_ok=True)
+            _remove_stale_staging(out / name)
+            stages[name] = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=out / name))
         for k, cap in enumerate(tqdm(captures, desc="ingest", unit="frame", disable=not progress,
                                      dynamic_ncols=True)):
             depth = np.ascontiguousarray(crop_frame(cap.depth_m, crop, cap.name))
@@ -164,26 +208,51 @@ def ingest(captures: Iterator[Capture], out: Path, split: float = 0.8, start: in
                 print(f"warning: {_name}: {count} {color} blobs; using the largest", file=sys.stderr)
 
             corners = cap.labels if cap.labels is not None else annotate_rgb(rgb, colors, on_multiple=warn)
-            while is_taken(out, n):  # with --start inside an existing range: skip, never overwrite
-                n += 1
             name = split_of(k, split, seed)
-            write_sample(staging / name, n, depth, rgb, corners, cap.depth_fmt)
+            m = len(staged)  # the staging number; the final one is chosen when it is put in place
+            write_sample(stages[name], m, depth, rgb, corners, cap.depth_fmt)
             if preview:
-                (staging / "preview").mkdir(parents=True, exist_ok=True)
-                write_rgb_png(staging / "preview" / f"image{n}_annotated.png", draw_preview(rgb, corners))
-            staged.append((name, n))
+                write_rgb_png(stages[name] / f"image{m}_annotated.png", draw_preview(rgb, corners))
+            staged.append((name, m))
             counts[name] += 1
             hist[int(np.isfinite(corners[:, 0]).sum())] += 1
+        final: list[tuple[str, int, int]] = []
+        for name, m in staged:  # depth and RGB of every sample first, each under the next free number
+            while True:
+                while is_taken(out, n):  # with --start inside an existing range: skip, never overwrite
+                    n += 1
+                tif = out / name / f"image{n}.tif"
+                try:
+                    _claim(stages[name] / f"image{m}.tif", tif)
+                    placed.append(tif)
+                    _claim(stages[name] / f"image{m}.png", out / name / f"image{n}.png")
+                    placed.append(out / name / f"image{n}.png")
+                    break
+                except FileExistsError:  # another ingest took this number meanwhile: leave its files alone
+                    if placed and placed[-1] == tif:
+                        placed.pop().unlink()
+                    n += 1
+            final.append((name, m, n))
             n += 1
-        for name, m in staged:  # every capture read: into place, each sample's CSV last (a CSV = a whole sample)
-            (out / name).mkdir(parents=True, exist_ok=True)
-            for suffix in (".tif", ".png", ".csv"):
-                os.replace(staging / name / f"image{m}{suffix}", out / name / f"image{m}{suffix}")
-            if preview:
-                (out / "preview").mkdir(parents=True, exist_ok=True)
-                os.replace(staging / "preview" / f"image{m}_annotated.png", out / "preview" / f"image{m}_annotated.png")
+        for name, m, f in final:  # then the CSVs: each one completes its sample
+            _claim(stages[name] / f"image{m}.csv", out / name / f"image{f}.csv")
+            placed.append(out / name / f"image{f}.csv")
+        ok = True
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        if not ok:  # a failed capture, a full disk, Ctrl-C: take back what was put in place
+            for p in reversed(placed):
+                p.unlink(missing_ok=True)
+        for d in stages.values():
+            if ok and preview:
+                (out / "preview").mkdir(exist_ok=True)
+                for name, m, f in final:
+                    if stages[name] == d:
+                        os.replace(d / f"image{m}_annotated.png", out / "preview" / f"image{f}_annotated.png")
+            shutil.rmtree(d, ignore_errors=True)
+        if not ok:
+            for d in reversed(made):
+                with contextlib.suppress(OSError):
+                    d.rmdir()  # only if empty: ours, made for this run
     counts.update({f"corners_{i}": h for i, h in enumerate(hist)})
     return counts
 
@@ -222,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
             raise DatasetError(f"{args.src}: neither a ROS bag nor a folder of capture files")
         counts = ingest(caps, args.out, args.split, args.start, args.seed, crop, colors, args.preview,
                         progress=sys.stderr.isatty())
-    except (DatasetError, ValueError) as e:
+    except (DatasetError, ValueError, OSError) as e:
         print(f"error: {' '.join(str(e).split())} (nothing written to {args.out})", file=sys.stderr)
         return 2
     if stats:

@@ -7,6 +7,7 @@ folders (sqlite3 ``.db3`` or ``.mcap``), and numpy to decode ``sensor_msgs/Image
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,13 +101,21 @@ def open_reader(path: str | Path) -> OpenedBag:
     return OpenedBag(shown, AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)))
 
 
-def _bag_errors() -> tuple[type[Exception], ...]:
-    from rosbags.highlevel import AnyReaderError
-    from rosbags.rosbag1 import ReaderError as Ros1Error
-    from rosbags.rosbag2 import ReaderError as Ros2Error
-    from rosbags.serde import SerdeError
+def _bag_error(path: Path, exc: BaseException) -> DatasetError | None:
+    """A DatasetError for an exception that rosbags raised while parsing ``path``; None for any other.
 
-    return AnyReaderError, Ros1Error, Ros2Error, SerdeError
+    rosbags signals a damaged file with its own error types, and with asserts, struct errors and the like
+    from its parsers: what counts is where it was raised (inside rosbags), not its type.
+    """
+    if not isinstance(exc, Exception):
+        return None  # KeyboardInterrupt, SystemExit: never a property of the file
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    if tb is None or f"{os.sep}rosbags{os.sep}" not in tb.tb_frame.f_code.co_filename:
+        return None
+    why = " ".join(str(exc).split()) or type(exc).__name__
+    return DatasetError(f"{path}: cannot read the bag ({why})")
 
 
 class OpenedBag:
@@ -118,14 +127,18 @@ class OpenedBag:
     def __enter__(self) -> Any:
         try:
             self.reader.open()
-        except _bag_errors() as e:
-            raise DatasetError(f"{self.path}: cannot read the bag ({' '.join(str(e).split())})") from e
+        except Exception as e:
+            err = _bag_error(self.path, e)
+            if err is None:
+                raise
+            raise err from e
         return self.reader
 
     def __exit__(self, _type, exc, _tb) -> bool:
         self.reader.close()
-        if isinstance(exc, _bag_errors()):
-            raise DatasetError(f"{self.path}: cannot read the bag ({' '.join(str(exc).split())})") from exc
+        err = _bag_error(self.path, exc) if exc is not None else None
+        if err is not None:
+            raise err from exc
         return False
 
 

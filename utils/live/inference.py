@@ -192,15 +192,19 @@ def torch_network(model: torch.nn.Module, precision: str, device: torch.device, 
 
 
 def weights_fingerprint(model: torch.nn.Module) -> str:
-    """SHA-256 of a model's parameters and buffers (names, shapes, float32 values): which weights an ONNX
-    export was made from, whatever file or precision they were stored in since."""
+    """SHA-256 of what a model computes with: its parameters and BatchNorm statistics (names, shapes, values
+    rounded to float16), i.e. which weights an ONNX export was made from. The rounding makes a checkpoint
+    shipped in float16 (``utils.tools.ship --fp16``) match the export of its float32 source; the step counter
+    BatchNorm keeps (``num_batches_tracked``) is left out, as inference never reads it."""
     import hashlib
 
     h = hashlib.sha256()
     for name, t in sorted(model.state_dict().items()):
+        if name.endswith("num_batches_tracked"):
+            continue
         t = t.detach().cpu()
         h.update(f"{name}:{tuple(t.shape)}:".encode())
-        h.update((t.float() if t.is_floating_point() else t).contiguous().numpy().tobytes())
+        h.update((t.half() if t.is_floating_point() else t).contiguous().numpy().tobytes())
     return h.hexdigest()
 
 

@@ -463,7 +463,12 @@ def run(args: argparse.Namespace) -> dict:
                             input_size=sizes.get(loo_column, 0))
                 for c, row in loo_specs]
     for d, folder in reals:  # a broken file fails now, not after every generated row has run
-        columns[0].evaluator.dataset(folder).verify(progress=args.progress, desc=f"--real {d}:")
+        seen = []
+        for c in columns:  # each column reads them with its own preprocessing (crop, depth or RGB)
+            ds = c.evaluator.dataset(folder)
+            if ds.cfg not in seen:
+                seen.append(ds.cfg)
+                ds.verify(progress=args.progress, desc=f"--real {d}:")
     warnings = [w for c in columns + loo_cols for w in c.warnings]
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)

@@ -279,9 +279,12 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     if cfg.train.finetune:
         best = Path(cfg.train.ckpt_dir) / "best_ckpt" / "model.pth"
         if best.exists() and best.resolve() == Path(cfg.run.ckpt).resolve():
-            raise ConfigError(f"fine-tuning {cfg.run.ckpt} would write this run's best checkpoint over it "
-                              f"(--ckpt_dir {cfg.train.ckpt_dir}); pass --ckpt_dir for this run, e.g. "
-                              f"--ckpt_dir checkpoints/mine")
+            other = "checkpoints/mine"
+            if Path(other).resolve() == Path(cfg.train.ckpt_dir).resolve():
+                other = f"{Path(cfg.train.ckpt_dir)}-finetuned"
+            raise ConfigError(f"fine-tuning {cfg.run.ckpt} would put this run's best checkpoint in its place "
+                              f"(--ckpt_dir {cfg.train.ckpt_dir}; it would be kept aside as model.prev1.pth); pass "
+                              f"a --ckpt_dir of its own, e.g. --ckpt_dir {other}")
     if cfg.run.ckpt:
         ckpt = read_checkpoint(cfg.run.ckpt)
         apply_checkpoint_config(cfg, cfg.run.ckpt, ckpt, given)
@@ -298,8 +301,6 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     seed_everything(cfg.train.seed)
     train_ds = make_dataset(cfg, "train", train=True)
     val_ds = make_dataset(cfg, "val", train=False)
-    if not cfg.data.skip_bad:  # (--skip_bad read them all already) a broken file fails now, not after an epoch
-        val_ds.verify(progress=show_progress and len(val_ds) > 200, desc="checking")
     model = model_from_config(cfg)
     if cfg.model.pretrained and ckpt is None:
         missing = load_pretrained_file(model, cfg.model.pretrained)
@@ -335,6 +336,9 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
                       f"(give a larger --num_epochs to continue)")
         else:
             print(f"fine-tuning from the weights of {cfg.run.ckpt} with a fresh optimizer")
+    if not cfg.data.skip_bad and start < cfg.train.num_epochs:
+        # (--skip_bad read every sample already) a broken validation file fails now, not after an epoch
+        val_ds.verify(progress=show_progress and len(val_ds) > 200, desc="checking")
     ev = EvalSettings.of(cfg)
     # `net` trains (DDP when several processes); `model` is the bare module that is saved and evaluated
     net = ddp.wrap_model(model, dctx, device)

@@ -282,9 +282,16 @@ def test_printed_table_round_trips(tmp_path, capsys):
 
 
 def test_print_colors_into_a_closed_pipe_is_quiet():
+    """`... | head`: the reader is gone before the table is written (its end of the pipe closed first)."""
+    import os
     import subprocess
     import sys
 
-    r = subprocess.run(f"{sys.executable} -m data.capture.annotate --print-colors | head -1", shell=True,
-                       capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[3])
-    assert r.returncode == 0 and r.stdout.strip() == "{" and r.stderr == "", r.stderr
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        r = subprocess.run([sys.executable, "-m", "data.capture.annotate", "--print-colors"], stdout=write_end,
+                           stderr=subprocess.PIPE, text=True, timeout=120, cwd=Path(__file__).resolve().parents[3])
+    finally:
+        os.close(write_end)
+    assert r.returncode == 0 and r.stderr == "", r.stderr

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -218,6 +219,120 @@ def test_ingest_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith(f"error: {bad}: cannot read the bag (") and err.count("\n") == 1, err
     assert not (tmp_path / "d").exists()
+
+
+def test_a_bag_damaged_anywhere_is_one_line(tmp_path, capsys):
+    """Record headers broken one at a time, through the bag: each ingest ends with 0 or with one error line
+    naming the bag, never a traceback, whether rosbags fails while opening or while reading messages."""
+    from data.capture.rosbag import open_reader
+
+    whole = tmp_path / "whole.bag"
+    msgs = []
+    for i in range(3):
+        rgb, depth, _ = frame(i)
+        msgs += [(SW_DEPTH_TOPIC, 1.0 + i, np.round(depth * 1000).astype(np.uint16), "16UC1"),
+                 ("/camera/rgb/image_rect_color", 1.0 + i, rgb, "rgb8")]
+    write_bag(whole, 1, msgs)
+    raw = whole.read_bytes()
+    ops = [i for i in range(len(raw) - 3) if raw[i:i + 3] == b"op="]
+    stages = set()
+    for k, at in enumerate(ops):
+        bad = tmp_path / f"bad{k}.bag"
+        b = bytearray(raw)
+        b[at - 8:at + 6] = b"\xff" * 14
+        bad.write_bytes(bytes(b))
+        stage = "open"
+        try:
+            with open_reader(bad) as reader:
+                stage = "read"
+                for _ in reader.messages():
+                    pass
+            stage = "none"
+        except DatasetError as e:
+            assert str(e).startswith(f"{bad}: cannot read the bag ("), e
+        stages.add(stage)
+        rc = ingest.main([str(bad), "--out", str(tmp_path / f"out{k}")])
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        assert rc == 0 or (rc == 2 and err.startswith(f"error: {bad}: cannot read the bag (")
+                           and err.count("\n") == 1), err
+        assert rc == 0 or not (tmp_path / f"out{k}").exists()
+    assert {"open", "read"} <= stages, stages  # both ways of failing were met
+
+
+def _captures(n: int) -> list:
+    caps = []
+    for i in range(n):
+        rgb, depth, labels = frame(i)
+        caps.append(ingest.Capture(f"c{i}", depth, rgb, "float", labels))
+    return caps
+
+
+def test_an_interrupt_while_placing_takes_back_what_was_placed(tmp_path, monkeypatch):
+    out = tmp_path / "data"
+    real, calls = ingest._claim, []
+
+    def claim(src, dst):
+        calls.append(dst)
+        if len(calls) == 5:  # depth and RGB of two samples placed, the third's depth next
+            raise KeyboardInterrupt
+        real(src, dst)
+
+    monkeypatch.setattr(ingest, "_claim", claim)
+    with pytest.raises(KeyboardInterrupt):
+        ingest.ingest(iter(_captures(4)), out, split=1.0, crop=None)
+    assert not out.exists()  # every file taken back, the staging and the folders made for the run removed
+    monkeypatch.setattr(ingest, "_claim", real)
+    ingest.ingest(iter(_captures(4)), out, split=1.0, crop=None)
+    assert sorted(samples(out)) == [0, 1, 2, 3]
+    assert [p.name for p in (out / "train_dataset").iterdir() if p.is_dir()] == []
+
+
+@pytest.mark.parametrize("race", [False, True])
+def test_a_number_taken_meanwhile_is_skipped_never_replaced(tmp_path, monkeypatch, race):
+    """Another ingest writes sample 0 while ours reads its captures: ours skips 0 and leaves those files alone.
+    ``race``: it writes them between our check of the number and our placing (the hard link refuses them)."""
+    out = tmp_path / "data"
+    if race:
+        monkeypatch.setattr(ingest, "is_taken", lambda _out, _n: False)
+
+    def caps():
+        yield from _captures(2)
+        folder = out / "train_dataset"  # after our last capture was read, before anything is placed
+        for suffix, data in ((".tif", b"theirs"), (".png", b"theirs"), (".csv", b"red,1,1\n")):
+            (folder / f"image0{suffix}").write_bytes(data)
+
+    ingest.ingest(caps(), out, split=1.0, crop=None)
+    assert sorted(samples(out)) == [0, 1, 2]
+    assert (out / "train_dataset" / "image0.tif").read_bytes() == b"theirs"
+    for n in (1, 2):
+        assert read_raw_array(out / "train_dataset" / f"image{n}.tif").dtype == np.float32
+
+
+def test_a_split_folder_on_another_filesystem(tmp_path):
+    import tempfile
+
+    elsewhere = Path(tempfile.mkdtemp(dir="/dev/shm")) if Path("/dev/shm").is_dir() else None
+    if elsewhere is None:
+        pytest.skip("no /dev/shm")
+    try:
+        out = tmp_path / "data"
+        out.mkdir()
+        (out / "train_dataset").symlink_to(elsewhere)
+        ingest.ingest(iter(_captures(2)), out, split=1.0, crop=None)
+        assert sorted(p.name for p in elsewhere.iterdir()) == ["image0.csv", "image0.png", "image0.tif",
+                                                              "image1.csv", "image1.png", "image1.tif"]
+    finally:
+        shutil.rmtree(elsewhere)
+
+
+def test_a_killed_ingests_staging_folder_is_removed(tmp_path):
+    out = tmp_path / "data"
+    stale = out / "train_dataset" / f"{ingest.STAGING_PREFIX}999999999-x"
+    stale.mkdir(parents=True)
+    (stale / "image0.tif").write_bytes(b"half")
+    ingest.ingest(iter(_captures(1)), out, split=1.0, crop=None)
+    assert not stale.exists() and sorted(samples(out)) == [0]
 
 
 def test_ingest_is_all_or_nothing(tmp_path, capsys):

@@ -410,6 +410,11 @@ def test_onnx_backend_refuses_an_export_of_other_weights(tmp_path, tiny_ckpt, on
         CornerDetector.from_checkpoint(other, backend="onnx", onnx_path=onnx_model)
     det = CornerDetector.from_checkpoint(tiny_ckpt, backend="onnx", onnx_path=onnx_model)  # its own: accepted
     assert det.name == str(tiny_ckpt)
+    # the same weights shipped in float16 are still the weights of that export
+    from utils.tools.ship import ship
+
+    ship(str(tiny_ckpt), str(tmp_path / "fp16.pth"), fp16=True)
+    CornerDetector.from_checkpoint(tmp_path / "fp16.pth", backend="onnx", onnx_path=onnx_model)
 
 
 def test_bf16_precision_runs_close_to_fp32(tiny_ckpt, device):

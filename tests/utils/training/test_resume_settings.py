@@ -146,10 +146,16 @@ def test_finetune_refuses_to_write_over_the_checkpoint_it_starts_from(runs):
     root, data = runs
     best = root / "full" / "best_ckpt" / "model.pth"
     before = best.read_bytes()
-    cfg, given = parse_config(["--ckpt", str(best), "--finetune", "True", "--data_dir", str(data),
-                               "--ckpt_dir", str(root / "full" / "." / ""), "--log_dir", "", "--num_epochs", "1"])
-    with pytest.raises(ConfigError, match=r"would write this run's best checkpoint over it .*pass --ckpt_dir"):
-        fit(cfg, given, show_progress=False)
+    link = root / "full-link"  # the same folder by another name: compared as files, not as strings
+    link.unlink(missing_ok=True)
+    link.symlink_to(root / "full")
+    for ckpt_dir in (link, root / "full" / ".." / "full"):
+        cfg, given = parse_config(["--ckpt", str(best), "--finetune", "True", "--data_dir", str(data),
+                                   "--ckpt_dir", str(ckpt_dir), "--log_dir", "", "--num_epochs", "1"])
+        with pytest.raises(ConfigError, match=r"would put this run's best checkpoint in its place .*kept aside as "
+                                              r"model\.prev1\.pth\); pass a --ckpt_dir of its own, e\.g\. "
+                                              r"--ckpt_dir checkpoints/mine$"):
+            fit(cfg, given, show_progress=False)
     assert best.read_bytes() == before and not list(best.parent.glob("model.prev*"))
 
 
