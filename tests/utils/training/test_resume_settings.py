@@ -200,3 +200,16 @@ def test_a_new_run_beside_another_runs_checkpoints_says_so(runs, tmp_path, capsy
     assert (f"note: {other} holds 2 checkpoint(s) of another run (hg_ckpt_0.pth .. hg_ckpt_1.pth); this run writes "
             f"beside them") in out, out
     assert (other / "hg_ckpt_0.prev1.pth").is_file() or list(other.glob("hg_ckpt_0.prev*.pth"))
+
+
+def test_a_resume_with_nothing_left_to_train_reads_no_validation_file(runs, tmp_path, capsys):
+    root, data = runs
+    bad = tmp_path / "data"
+    shutil.copytree(data, bad)
+    tif = sorted((bad / "val_dataset").glob("image*.tif"))[0]
+    tif.write_bytes(tif.read_bytes()[:400])  # would fail the check, were it made
+    ck = _copy(root, "done")
+    shutil.copy(root / "full" / "hg_ckpt_1.pth", ck / "hg_ckpt_1.pth")
+    cfg, given = parse_config(["--ckpt", str(ck / "hg_ckpt_1.pth"), "--data_dir", str(bad)])
+    fit(cfg, given, show_progress=False)
+    assert "nothing to train" in capsys.readouterr().out
