@@ -28,6 +28,8 @@ while [[ $# -gt 0 ]]; do
     *) extra+=("$1"); shift ;;
   esac
 done
+# relative to where the command was given, in both modes (generation runs from the repository root)
+[[ "$out" = /* ]] || out="$PWD/$out"
 
 has_dataset() {
   local d
@@ -64,9 +66,12 @@ if has_dataset "$out" && [[ $force -ne 1 ]]; then
   echo "error: $out already holds a dataset; use --force to replace it" >&2
   exit 1
 fi
+made_out=0
+[[ -d "$out" ]] || made_out=1
 mkdir -p "$out"
 tmp="$(mktemp -d "$out/.download.XXXXXX")"
-trap 'rm -rf "$tmp"' EXIT
+# a failed download leaves nothing behind: its temp folder, and --out itself when this run made it
+trap 'rm -rf "$tmp"; if [[ $made_out -eq 1 ]]; then rmdir "$out" 2>/dev/null || true; fi' EXIT
 archive="$tmp/archive"
 # shellcheck source=../utils/fetch_verified.sh
 source "$root/utils/fetch_verified.sh"
@@ -90,6 +95,8 @@ for d in train_dataset val_dataset; do
   rm -rf "${out:?}/$d"
   mv "$src/$d" "$out/$d"
 done
-[[ -f "$src/meta.json" ]] && mv "$src/meta.json" "$out/meta.json"
+# the replaced dataset's records go with it: a meta.json (or mix.json) left behind would describe other samples
+rm -f "$out/meta.json" "$out/mix.json"
+if [[ -f "$src/meta.json" ]]; then mv "$src/meta.json" "$out/meta.json"; fi
 echo "unpacked into $out: $(ls "$out/train_dataset" | grep -c '\.csv$') train / $(ls "$out/val_dataset" | grep -c '\.csv$') val samples"
 print_fingerprint

@@ -93,7 +93,8 @@ def read_vicos(root: Path) -> list[Sample]:
         corners, dirs = parse_points(where, ann[key])
         base, rgb, depth, fields = locate(root, key)
         if rgb is None and depth is None:
-            raise DatasetError(f"{where}: neither {base / 'rgb'}/<name>.jpg nor {base / 'depth'}/<name>.npy exists")
+            raise DatasetError(f"{where}: neither {base / 'rgb' / Path(key).stem}.jpg nor "
+                               f"{base / 'depth' / Path(key).stem}.npy exists")
         out.append(Sample(key, positional_names(len(corners)), corners, dirs, _loader(depth, rgb), fields=fields))
     return out
 

@@ -14,6 +14,7 @@ import math
 import os
 import shutil
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -207,6 +208,15 @@ def _existing(out: Path) -> list[Path]:
     return found
 
 
+def _finished_meta(out: Path) -> dict | None:
+    """The meta.json of a dataset this generator finished in ``out``, or None."""
+    try:
+        meta = json.loads((out / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) and meta.get("generator") == "data.synthetic.generate" else None
+
+
 def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False, resume: bool = False,
              progress: bool = True) -> dict:
     """Write the dataset to ``out``; returns the meta dictionary (also written as meta.json)."""
@@ -222,8 +232,14 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
                 raise UserError(f"{out} holds a run with other parameters; "
                                 f"rerun with the same flags or use --force")
         elif existing:
-            raise UserError(f"{out} holds a dataset that was not made by this generator's "
-                            f"--resume bookkeeping; use --force to replace it")
+            meta = _finished_meta(out)
+            if meta is not None and meta.get("params") == pdict:
+                print(f"{out}: already complete ({params.num} samples with these parameters); nothing to do",
+                      file=sys.stderr)
+                return meta
+            what = ("a finished dataset made with other parameters" if meta is not None
+                    else "a dataset that this generator's --resume did not start")
+            raise UserError(f"{out} holds {what}; rerun with its flags, or use --force to replace it")
     elif existing:
         if not force:
             raise UserError(f"{out} already holds a dataset ({', '.join(str(p) for p in existing)}); "
@@ -241,18 +257,20 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
 
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=f"synthetic ({params.engine})",
                unit="sample", disable=not progress)
-    if workers <= 1:
-        for j in todo:
-            _worker(j)
-            bar.update(1)
-    else:
-        import multiprocessing as mp
-
-        # spawn, not fork: a forked child inherits locks of the parent's OpenCV/OpenMP thread pools and can hang
-        with mp.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
-            for _ in pool.imap_unordered(_worker, todo, chunksize=1):
+    try:
+        if workers <= 1:
+            for j in todo:
+                _worker(j)
                 bar.update(1)
-    bar.close()
+        else:
+            import multiprocessing as mp
+
+            # spawn, not fork: a forked child inherits locks of the parent's OpenCV/OpenMP thread pools and can hang
+            with mp.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+                for _ in pool.imap_unordered(_worker, todo, chunksize=1):
+                    bar.update(1)
+    finally:
+        bar.close()  # before an interrupt's message
     elapsed = time.perf_counter() - t0
     os.sync()  # the samples were written without a per-file fsync (os.sync cannot report errors; rename did)
     samples = [json.loads((state / "samples" / f"image{i}.json").read_text()) for i in range(params.num)]
@@ -276,6 +294,10 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
 
 
 def _init_worker() -> None:
+    import signal
+
+    # Ctrl-C reaches the whole process group: the parent stops the pool and reports; workers stay quiet
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     # one thread per process: the 2 cores are shared and the workers already fill them
     os.environ["OMP_NUM_THREADS"] = "1"
     try:
@@ -340,11 +362,27 @@ def main(argv: list[str] | None = None) -> int:
     params = GenParams(num=a.num, seed=a.seed, engine=a.engine, val_fraction=a.val_fraction,
                        depth_format=a.depth_format, min_tape_px=a.min_tape_px, fx=a.fx, fy=a.fy,
                        cam_height=a.cam_height, physics_timestep=a.physics_timestep, profile=a.profile, wide=wide)
+    import signal
+
+    def stop(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    # SIGTERM (kill, systemd, a batch system) stops like Ctrl-C: the finished samples are kept for --resume
+    old = signal.signal(signal.SIGTERM, stop) if threading.current_thread() is threading.main_thread() else None
     try:
         generate(a.out, params, workers=a.workers, force=a.force, resume=a.resume, progress=not a.quiet)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        done = len(list((Path(a.out) / STATE_DIR / "samples").glob("image*.json")))
+        again = " ".join(arg for arg in (argv if argv is not None else sys.argv[1:]) if arg not in ("--force",))
+        print(f"\ninterrupted: {done} of {a.num} samples are finished and kept; complete them with "
+              f"`python -m data.synthetic {again}{'' if a.resume else ' --resume'}`", file=sys.stderr)
+        return 130
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
     return 0
 
 

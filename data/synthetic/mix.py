@@ -34,18 +34,25 @@ def _link_split(src: Path, dst: Path, prefix: str) -> int:
 def mix(out: Path, sources: list[Path], val_sources: list[Path] | None = None, force: bool = False) -> dict:
     """Link the sources' splits into ``out``; returns the record also written as ``out/mix.json``."""
     out = Path(out)
+    val_sources = sources if val_sources is None else val_sources
+    for s in list(sources) + list(val_sources):  # before anything of an earlier mix is removed
+        if not (Path(s) / "train_dataset").is_dir() and not (Path(s) / "val_dataset").is_dir():
+            raise DatasetError(f"{s}: no train_dataset/ or val_dataset/ folder")
     if out.exists() and any(out.iterdir()):
         if not force:
             raise DatasetError(f"{out}: already exists and is not empty; use --force to replace it")
+        # --force replaces a mix: links and its mix.json, never a dataset's own files
+        real = [f for sub in ("train_dataset", "val_dataset") if (out / sub).is_dir()
+                for f in (out / sub).iterdir() if not f.is_symlink()]
+        if real or not (out / "mix.json").is_file():
+            what = f"{real[0]} is a file, not a link" if real else "it has no mix.json"
+            raise DatasetError(f"{out}: not a mix ({what}); --force replaces only a mix's links, so choose "
+                               f"another --out")
         for sub in ("train_dataset", "val_dataset"):
             d = out / sub
             if d.is_dir():
                 for f in d.iterdir():
                     f.unlink()
-    val_sources = sources if val_sources is None else val_sources
-    for s in list(sources) + list(val_sources):
-        if not (Path(s) / "train_dataset").is_dir() and not (Path(s) / "val_dataset").is_dir():
-            raise DatasetError(f"{s}: no train_dataset/ or val_dataset/ folder")
     (out / "train_dataset").mkdir(parents=True, exist_ok=True)
     (out / "val_dataset").mkdir(parents=True, exist_ok=True)
     record = {"sources": {}, "train": 0, "val": 0}

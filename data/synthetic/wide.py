@@ -20,6 +20,10 @@ from data.synthetic.cloth import Cloth, place
 from data.synthetic.render import Camera, shade_rgb
 from data.synthetic.scene import Table, random_clutter, render_scene
 
+# ranges whose low end must be above 0 (a camera under the table, a towel of no size, logs of 0)
+POSITIVE_RANGES = {"height_range", "fx_range", "size_range", "aspect_range", "thickness_range", "wrinkle_range",
+                   "tape_range", "apparent_px"}
+
 
 @dataclass
 class WideParams:
@@ -56,6 +60,29 @@ class WideParams:
         bad = sorted(set(over) - known)
         if bad:
             raise ValueError(f"unknown wide-profile parameter(s): {', '.join(bad)}; known: {', '.join(sorted(known))}")
+        defaults = cls()
+        for k, v in over.items():  # each value of the type and sense of its default: a bad one is one line
+            d = getattr(defaults, k)
+            if isinstance(d, tuple):
+                if not (isinstance(v, (list, tuple)) and len(v) == 2
+                        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                    raise ValueError(f"{k}: expected [low, high] (two numbers), got {v!r}")
+                if not v[0] <= v[1]:
+                    raise ValueError(f"{k}: low {v[0]} is above high {v[1]}")
+                if k in POSITIVE_RANGES and v[0] <= 0:
+                    raise ValueError(f"{k}: must be above 0, got {v!r}")
+            elif isinstance(d, dict):
+                if not isinstance(v, dict) or not v:
+                    raise ValueError(f"{k}: expected an object of weights like {d}, got {v!r}")
+                unknown = sorted(set(v) - set(d))
+                if unknown:
+                    raise ValueError(f"{k}: unknown {unknown[0]!r}; known: {', '.join(d)}")
+                if any(not isinstance(x, (int, float)) or x < 0 for x in v.values()) or not sum(v.values()) > 0:
+                    raise ValueError(f"{k}: weights must be numbers >= 0, not all 0, got {v!r}")
+            elif not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"{k}: expected a number >= 0, got {v!r}")
+            elif k.endswith("_prob") and v > 1:
+                raise ValueError(f"{k}: a probability, at most 1, got {v!r}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in over.items()})
 
     def to_dict(self) -> dict:

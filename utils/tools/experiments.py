@@ -186,9 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrained", default="", help="MPII hg_s2_b1 weights: adds the pretrained-start run")
     ap.add_argument("--only", default="", help="comma-separated run names to train (default: all)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--force", action="store_true", help="replace an earlier run's results in --out")
     args = ap.parse_args(argv)
     schedule = "quick" if args.quick else args.schedule
     out = Path(args.out)
+    if (out / "results.json").is_file() and not (args.only or args.force):  # the project's own live in results/
+        print(f"error: {out / 'results.json'}: an earlier run's results are there; pass --force to replace them, "
+              f"--only RUN,... to add or redo runs, or another --out", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     rows = run_grid(args.data_dir, out, schedule, args.seed, args.pretrained,
                     [s for s in args.only.split(",") if s] or None, show_progress=not args.quick)

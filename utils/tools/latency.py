@@ -48,8 +48,18 @@ def bench(ckpt: str | None, frames: int, precisions: Sequence[str], backends: Se
             export_onnx(ckpt, onnx_path, verify=False)
         depth = synthetic_frame()
         rows = []
+        from utils.live.inference import choose_precision
+
         for backend in backends:
-            for precision in (precisions if backend in ("torch", "compiled") else ["fp32"]):
+            done = set()
+            for asked in (precisions if backend in ("torch", "compiled") else ["fp32"]):
+                # the precision that really runs: bf16 without native support runs (and is timed) as fp32
+                precision = choose_precision(asked, torch.device("cpu"), warn=False) if backend != "onnx" else asked
+                if precision in done:
+                    print(f"{backend}/{asked}: runs as {precision} on this CPU (no native bf16); not timed twice",
+                          file=sys.stderr)
+                    continue
+                done.add(precision)
                 # "compiled": the torch backend with torch.compile (its compilation is in the warm-up)
                 det = CornerDetector.from_checkpoint(ckpt, backend="torch" if backend == "compiled" else backend,
                                                      onnx_path=onnx_path, precision=precision,
@@ -67,6 +77,9 @@ def bench(ckpt: str | None, frames: int, precisions: Sequence[str], backends: Se
                 rows.append(row)
                 print(f"{backend}/{precision}: " + log.summary(wall), file=sys.stderr)
     return rows
+
+
+BACKENDS = ("torch", "onnx", "compiled")
 
 
 def save_report_size_checkpoint(path: str | Path, features: int = 256, input_size: int = 495) -> None:
@@ -108,17 +121,29 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.bench:
         ap.error("nothing to do; pass --bench")
+    backends = args.backends.split(",")
+    if bad := [b for b in backends if b not in BACKENDS]:
+        ap.error(f"--backends: unknown {bad[0]!r}; choose from {', '.join(BACKENDS)}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    rows = bench(args.ckpt, args.frames, args.precisions.split(","), args.backends.split(","),
-                 features=args.features, input_size=args.input_size)
+    from data.files.errors import DatasetError, UserError
+    from utils.checkpoint import CheckpointError
+    from utils.optional import MissingPackageError
+
+    try:
+        rows = bench(args.ckpt, args.frames, args.precisions.split(","), backends,
+                     features=args.features, input_size=args.input_size)
+    except (CheckpointError, DatasetError, UserError, MissingPackageError, ValueError, OSError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
     import os
 
     from utils.runtime import cpu_model
 
     cpu = cpu_model()
     what = args.ckpt or f"random weights, features {args.features}, input {args.input_size}"
-    print(f"{time.strftime('%Y-%m-%d')}, {cpu}, {os.cpu_count()} cores, torch {torch.__version__} "
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(f"{time.strftime('%Y-%m-%d')}, {cpu}, {cores} cores, torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), load average {os.getloadavg()[0]:.1f}; {what}")
     print(bench_table(rows))
     return 0

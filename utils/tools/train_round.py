@@ -16,8 +16,8 @@ lent for minutes (a GPU, a faster CPU) spends them training rather than being se
 3. runs ``main.py`` to fine-tune ``CKPT`` on the mix with the wide recipe's flags (any given after ``--`` win)
    in two phases of what is left of ``M`` minutes less ``--reserve``: lr 5e-4 for 70% of it, then the run
    resumed at 5e-5 (optimizer state and epoch count kept) for the rest, each ended by ``--time_limit``;
-   checkpoints in ``DIR/ckpts`` (an earlier run's folder is kept as ``ckpts.prevK``), the best epoch chosen on
-   the wide set's validation split;
+   checkpoints in ``DIR/ckpts`` (an earlier run's folder is kept as ``ckpts.prevK``, with its round.json), the
+   best epoch chosen on the wide set's validation split;
 4. compares the round's best epoch with ``CKPT`` itself on that validation split (evaluated before training),
    says when the round did not improve on it, evaluates the best checkpoint on the default dataset's
    validation split (the report profile; the wide split it was chosen on is not the one reported) and writes
@@ -145,6 +145,10 @@ def _fresh_folder(folder: Path, log) -> None:
         aside = folder.with_name(f"{folder.name}.prev{k}")
         folder.rename(aside)
         log(f"{folder} held an earlier run's checkpoints: kept as {aside}")
+        record = folder.parent / "round.json"  # and its record beside them, which this run rewrites
+        if record.is_file():
+            record.rename(aside / "round.json")
+            log(f"{record} of that run: kept as {aside / 'round.json'}")
 
 
 def _epoch_seconds(ckpt: dict, since_epoch: int) -> list[float]:

@@ -220,6 +220,40 @@ def test_resume_after_kill_gives_same_files(small_dataset, tmp_path):
     assert _files(out) == _files(small_dataset)
 
 
+def test_resume_of_a_finished_dataset_does_nothing_and_says_so(small_dataset, capsys):
+    before = _files(small_dataset)
+    meta = generate(small_dataset, _params(), progress=False, resume=True)
+    assert meta["params"]["num"] == 5 and _files(small_dataset) == before
+    assert "already complete (5 samples with these parameters); nothing to do" in capsys.readouterr().err
+    with pytest.raises(UserError, match="holds a finished dataset made with other parameters; rerun with its flags"):
+        generate(small_dataset, _params(num=6), progress=False, resume=True)
+    assert _files(small_dataset) == before
+
+
+def test_an_interrupt_keeps_the_finished_samples_and_says_how_to_resume(small_dataset, tmp_path, capsys,
+                                                                          monkeypatch):
+    from data.synthetic import generate as gen
+
+    real, calls = gen._worker, []
+
+    def worker(job):
+        calls.append(job)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # Ctrl-C (SIGTERM raises the same) while the third sample is made
+        return real(job)
+
+    monkeypatch.setattr(gen, "_worker", worker)
+    out = tmp_path / "cut"
+    argv = ["--out", str(out), "--num", "5", "--seed", "3", "--engine", "procedural", "--quiet"]
+    assert gen.main(argv) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"interrupted: 2 of 5 samples are finished and kept; complete them with "
+                       f"`python -m data.synthetic {' '.join(argv)} --resume`"), err
+    monkeypatch.setattr(gen, "_worker", real)
+    assert gen.main([*argv, "--resume"]) == 0
+    assert _files(out) == _files(small_dataset)
+
+
 def test_get_dataset_refuses_wrong_checksum(tmp_path):
     import tarfile
 
@@ -236,7 +270,7 @@ def test_get_dataset_refuses_wrong_checksum(tmp_path):
     bad = subprocess.run(["bash", script, "--url", arc.as_uri(), "--sha256", "0" * 64, "--out", str(dest)],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "checksum" in bad.stderr
-    assert not dest.exists() or not any(p for p in dest.rglob("*") if p.is_file())
+    assert not dest.exists()  # a failed download leaves nothing, not even the --out it made
     good_sha = hashlib.sha256(arc.read_bytes()).hexdigest()
     ok = subprocess.run(["bash", script, "--url", arc.as_uri(), "--sha256", good_sha, "--out", str(dest)],
                         capture_output=True, text=True)
@@ -245,6 +279,24 @@ def test_get_dataset_refuses_wrong_checksum(tmp_path):
     again = subprocess.run(["bash", script, "--url", arc.as_uri(), "--sha256", good_sha, "--out", str(dest)],
                            capture_output=True, text=True)
     assert again.returncode != 0 and "--force" in again.stderr
+    # --force replaces a dataset with its record: the old meta.json must not describe the new samples
+    (dest / "meta.json").write_text('{"samples": "the old ones"}')
+    forced = subprocess.run(["bash", script, "--url", arc.as_uri(), "--sha256", good_sha, "--out", str(dest),
+                             "--force"], capture_output=True, text=True)
+    assert forced.returncode == 0, forced.stderr
+    assert not (dest / "meta.json").exists() and (dest / "train_dataset" / "image0.csv").is_file()
+    # a relative --out is relative to where the command is given
+    rel = subprocess.run(["bash", script, "--url", arc.as_uri(), "--sha256", good_sha, "--out", "rel"],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert rel.returncode == 0 and (tmp_path / "rel" / "train_dataset" / "image0.csv").is_file(), rel.stderr
+
+
+def test_get_dataset_generates_into_a_relative_out_where_it_is_given(tmp_path):
+    script = str(ROOT / "data" / "get_dataset.sh")
+    r = subprocess.run(["bash", script, "--out", "rel", "--engine", "procedural", "--num", "2", "--workers", "1",
+                        "--quiet"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert len(list((tmp_path / "rel").glob("*_dataset/*.csv"))) == 2 and not (ROOT / "rel").exists()
 
 
 def test_tiny_physics_mesh_settles():

@@ -65,6 +65,27 @@ def test_an_override_narrows_exactly_one_factor():
         WideParams.from_overrides({"hieght_range": [1, 2]})
 
 
+@pytest.mark.parametrize("over, why", [
+    ({"height_range": [1.2, 1.0]}, "height_range: low 1.2 is above high 1.0"),
+    ({"height_range": 1.0}, r"height_range: expected \[low, high\] \(two numbers\), got 1.0"),
+    ({"height_range": [-1, 0]}, r"height_range: must be above 0, got \[-1, 0\]"),
+    ({"sensor_mix": {"foo": 1}}, "sensor_mix: unknown 'foo'; known: structured_light, active_stereo"),
+    ({"sensor_mix": {"time_of_flight": 0}}, "sensor_mix: weights must be numbers >= 0, not all 0"),
+    ({"edge_prob": 1.5}, "edge_prob: a probability, at most 1"),
+    ({"clutter_max": "3"}, "clutter_max: expected a number >= 0"),
+])
+def test_a_bad_override_value_is_one_line_before_any_file(over, why, tmp_path, capsys):
+    with pytest.raises(ValueError, match=why):
+        WideParams.from_overrides(over)
+    from data.synthetic.generate import main
+
+    (k, v), = over.items()
+    with pytest.raises(SystemExit) as e:
+        main(["--out", str(tmp_path / "w"), "--num", "2", "--profile", "wide", "--wide", f"{k}={json.dumps(v)}"])
+    assert e.value.code == 2 and "--wide: " in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
+
+
 def test_same_seed_same_sample_and_the_report_profile_is_not_the_wide_one(wide_samples):
     again, meta = generate_sample(_wide(), 0)
     np.testing.assert_array_equal(again["depth"], wide_samples[0][0]["depth"])
@@ -199,3 +220,17 @@ def test_mix_links_every_source_under_its_own_prefix(tmp_path, tiny_dataset):
         (b / "train_dataset" / "image1.tif").resolve()
     with pytest.raises(DatasetError, match="not empty"):
         mix(tmp_path / "m", [a])
+    assert mix(tmp_path / "m", [a], force=True)["train"] == 3  # --force replaces a mix
+
+
+def test_mix_force_never_touches_a_real_dataset(tmp_path, tiny_dataset):
+    a = tiny_dataset(n_train=2, n_val=1, seed=3)
+    real = tiny_dataset(n_train=2, n_val=1, seed=4)
+    before = sorted(p.name for p in real.rglob("*") if p.is_file())
+    with pytest.raises(DatasetError, match=r"not a mix \(.*image0\..* is a file, not a link\); --force replaces only"):
+        mix(real, [a], force=True)
+    with pytest.raises(DatasetError, match="no train_dataset/ or val_dataset/ folder"):
+        mix(tmp_path / "m", [a])
+        mix(tmp_path / "m", [tmp_path / "nothing"], force=True)  # a bad source: the old mix is left whole
+    assert sorted(p.name for p in real.rglob("*") if p.is_file()) == before
+    assert len(list((tmp_path / "m" / "train_dataset").glob("*.csv"))) == 2

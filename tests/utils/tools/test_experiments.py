@@ -41,6 +41,17 @@ def test_only_rerun_keeps_the_other_runs_rows(tmp_path, tiny_dataset):
     assert 0 <= rows[2]["best_recall"] <= 100 and rows[2]["epochs"] == 2
 
 
+def test_an_earlier_runs_results_are_kept_unless_force(tmp_path, capsys, tiny_dataset):
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / "results.json").write_text("[]")
+    assert main(["--quick", "--data_dir", str(tiny_dataset(4, 2, seed=23)), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"error: {out / 'results.json'}: an earlier run's results are there; pass --force to replace "
+                   f"them, --only RUN,... to add or redo runs, or another --out\n")
+    assert (out / "results.json").read_text() == "[]" and not (out / "runs").exists()
+
+
 def test_merge_refuses_rows_of_another_schedule():
     from utils.tools.experiments import merge_rows
 

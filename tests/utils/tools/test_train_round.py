@@ -68,6 +68,7 @@ def test_the_score_of_a_report_line_is_the_one_training_selects_on():
 def test_a_rerun_keeps_complete_sets_and_the_earlier_checkpoints(round_dir, capsys):
     out = round_dir["out"]
     first = read_checkpoint(out / "ckpts" / "hg_ckpt_1.pth")["model_state_dict"]
+    first_record = (out / "round.json").read_text()
     assert train_round.main(round_dir["argv"]) == 0
     printed = capsys.readouterr().out
     assert "wide_proc: complete, kept (6 samples, seed 41000)" in printed and "rep_proc: complete, kept" in printed
@@ -75,6 +76,7 @@ def test_a_rerun_keeps_complete_sets_and_the_earlier_checkpoints(round_dir, caps
     assert f"{out / 'ckpts'} held an earlier run's checkpoints: kept as {out / 'ckpts.prev1'}" in printed
     kept = read_checkpoint(out / "ckpts.prev1" / "hg_ckpt_1.pth")["model_state_dict"]
     assert all((kept[k] == first[k]).all() for k in first)
+    assert (out / "ckpts.prev1" / "round.json").read_text() == first_record  # its record kept with them
     again = json.loads((out / "round.json").read_text())
     second = again["train"][1]["command"]
     assert second[second.index("--ckpt") + 1] == str(out / "ckpts" / "hg_ckpt_0.pth")
