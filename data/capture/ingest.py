@@ -238,16 +238,15 @@ def ingest(captures: Iterator[Capture], out: Path, split: float = 0.8, start: in
             _claim(stages[name] / f"image{m}.csv", out / name / f"image{f}.csv")
             placed.append(out / name / f"image{f}.csv")
         ok = True
+        if preview:  # pictures for looking at, not samples: after the samples are whole
+            (out / "preview").mkdir(exist_ok=True)
+            for name, m, f in final:
+                os.replace(stages[name] / f"image{m}_annotated.png", out / "preview" / f"image{f}_annotated.png")
     finally:
         if not ok:  # a failed capture, a full disk, Ctrl-C: take back what was put in place
             for p in reversed(placed):
                 p.unlink(missing_ok=True)
         for d in stages.values():
-            if ok and preview:
-                (out / "preview").mkdir(exist_ok=True)
-                for name, m, f in final:
-                    if stages[name] == d:
-                        os.replace(d / f"image{m}_annotated.png", out / "preview" / f"image{f}_annotated.png")
             shutil.rmtree(d, ignore_errors=True)
         if not ok:
             for d in reversed(made):

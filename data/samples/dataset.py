@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -125,22 +126,31 @@ class CornerDataset(Dataset):
         if not self.cfg.depth and f.rgb is None:
             raise DatasetError(f"{f.csv}: no RGB file for this sample (looked for {f.name}.png)")
 
-    def _drop_bad(self) -> None:
-        """Read every sample once; drop the broken ones with one warning line each, then say how many."""
+    def _read_each(self, progress: bool,
+                   desc: str = "checking") -> Iterator[tuple[SampleFiles, DatasetError | None]]:
+        """Every sample read once, fully decoded (a truncated file must fail here, not hours later), with its
+        error or None."""
         from tqdm import tqdm
 
-        good = []
-        for f in tqdm(self.files, desc=f"checking {self.split_dir}", unit="sample", leave=False, dynamic_ncols=True,
-                      disable=len(self.files) < 200 or not sys.stderr.isatty()):
+        for f in tqdm(self.files, desc=f"{desc} {self.split_dir}", unit="sample", leave=False, dynamic_ncols=True,
+                      disable=not progress):
             try:
                 self._check_present(f)
-                # Fully decoded, not just the headers: a truncated file must fail here, not hours later.
                 self._load_files(f)
             except DatasetError as e:
+                yield f, e
+                continue
+            yield f, None
+
+    def _drop_bad(self) -> None:
+        """Read every sample once; drop the broken ones with one warning line each, then say how many."""
+        good = []
+        for f, e in self._read_each(progress=len(self.files) >= 200 and sys.stderr.isatty()):
+            if e is not None:
                 self.skipped.append((f, str(e)))
                 print(f"warning: skipping sample {f.name}: {e}", file=sys.stderr)
-                continue
-            good.append(f)
+            else:
+                good.append(f)
         if self.skipped:
             print(f"skipped {len(self.skipped)} bad sample(s) of {len(self.files)} in {self.split_dir}; "
                   f"using {len(good)}", file=sys.stderr)
@@ -154,11 +164,9 @@ class CornerDataset(Dataset):
         For a split that is read only after other work (validation after a training epoch, real rows after
         the generated ones): the error comes before that work, not after it.
         """
-        from tqdm import tqdm
-
-        for f in tqdm(self.files, desc=f"{desc} {self.split_dir}", unit="sample", disable=not progress,
-                      dynamic_ncols=True, leave=False):
-            self._load_files(f)
+        for _f, e in self._read_each(progress, desc):
+            if e is not None:
+                raise e
 
     def __len__(self) -> int:
         return len(self.files)

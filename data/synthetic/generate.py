@@ -13,6 +13,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -294,8 +295,6 @@ def generate(out: Path, params: GenParams, workers: int = 1, force: bool = False
 
 
 def _init_worker() -> None:
-    import signal
-
     # Ctrl-C reaches the whole process group: the parent stops the pool and reports; workers stay quiet
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # one thread per process: the 2 cores are shared and the workers already fill them
@@ -362,8 +361,6 @@ def main(argv: list[str] | None = None) -> int:
     params = GenParams(num=a.num, seed=a.seed, engine=a.engine, val_fraction=a.val_fraction,
                        depth_format=a.depth_format, min_tape_px=a.min_tape_px, fx=a.fx, fy=a.fy,
                        cam_height=a.cam_height, physics_timestep=a.physics_timestep, profile=a.profile, wide=wide)
-    import signal
-
     def stop(*_: object) -> None:
         raise KeyboardInterrupt
 

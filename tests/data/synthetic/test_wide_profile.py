@@ -229,8 +229,8 @@ def test_mix_force_never_touches_a_real_dataset(tmp_path, tiny_dataset):
     before = sorted(p.name for p in real.rglob("*") if p.is_file())
     with pytest.raises(DatasetError, match=r"not a mix \(.*image0\..* is a file, not a link\); --force replaces only"):
         mix(real, [a], force=True)
+    mix(tmp_path / "m", [a])
     with pytest.raises(DatasetError, match="no train_dataset/ or val_dataset/ folder"):
-        mix(tmp_path / "m", [a])
         mix(tmp_path / "m", [tmp_path / "nothing"], force=True)  # a bad source: the old mix is left whole
     assert sorted(p.name for p in real.rglob("*") if p.is_file()) == before
     assert len(list((tmp_path / "m" / "train_dataset").glob("*.csv"))) == 2
