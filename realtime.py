@@ -4,7 +4,8 @@
 ``ros`` or ``camera:N``. Each frame gives one JSON line (stdout or ``--jsonl FILE``); the
 picture goes to a window when a display exists, or to ``--video FILE.mp4`` / ``--frames DIR``.
 With ``--source ros --publish`` the detections are also published as ROS messages (the
-node of utils/live/ros_node.py). The crop, input size and channels come from the checkpoint.
+node of utils/live/ros_node.py). The crop, input size and channels come from the checkpoint (``--crop`` and
+``--input_size`` read it with another crop box or input size, as main.py's flags do).
 SIGINT and SIGTERM end the run after the current frame, with the summary line.
 See docs/realtime.md.
 """
@@ -27,7 +28,7 @@ import numpy as np
 
 from data.files.errors import DatasetError, UserError
 from utils.checkpoint import CheckpointError
-from utils.config import Parser, str2bool
+from utils.config import Parser, flag_kwargs, str2bool
 from utils.heatmaps.peaks import MIN_DISTANCE
 from utils.live.frames import CAMERA_TIMEOUT, DEPTH_SCALE, MAX_DT
 from utils.live.inference import (
@@ -65,6 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--input_size", type=int, default=0,
                     help="network input side (default 0: the one the checkpoint was trained at; docs/results.md "
                          "measures the shipped model at 320); applies to --compare too")
+    # main.py's --crop (utils/config.py's field: its type and help); not given, the checkpoint's crop, as main.py
+    # --train False takes it. Empty is "not given" too: a launch file passes --crop=$(arg crop) with an empty default.
+    # (%(default)s, the empty default, keeps argparse from appending "(default: )".)
+    crop = flag_kwargs("crop")
+    ap.add_argument("--crop", **{**crop, "default": "", "help": crop["help"] + "; applies to --compare too (default: "
+                                                                               "the checkpoint's crop%(default)s)"})
     ap.add_argument("--window", type=int, default=DEPTH_WINDOW, help="depth median over a (2W+1)-square window")
     ap.add_argument("--intrinsics", default=None,
                     help="fx,fy,cx,cy in full-frame pixels (default: the bag's camera_info, else Xtion "
@@ -305,12 +312,13 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
           "subpixel": args.subpixel, "window": args.window}
     det = CornerDetector.from_checkpoint(args.ckpt, backend=args.backend, onnx_path=args.onnx,
                                          precision=args.precision, device=args.device,
-                                         compile=args.compile, input_size=args.input_size, **kw)
+                                         compile=args.compile, input_size=args.input_size, crop=args.crop, **kw)
     det_b = None
     if args.compare:
         # the comparison model runs on torch (an ONNX file of its own would need a second --onnx)
         det_b = CornerDetector.from_checkpoint(args.compare, precision=args.precision if args.backend == "torch"
-                                               else "fp32", device=args.device, input_size=args.input_size, **kw)
+                                               else "fp32", device=args.device, input_size=args.input_size,
+                                               crop=args.crop, **kw)
         if det_b.spec != det.spec:
             print(f"note: {args.compare} was trained with other preprocessing ({det_b.spec}); each model gets "
                   f"its own input", file=sys.stderr)
@@ -339,7 +347,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
     jsonl = open(args.jsonl, "w", encoding="utf-8") if args.jsonl else sys.stdout  # noqa: SIM115
     summary_to = sys.stdout if args.jsonl else sys.stderr  # keep stdout pure JSON lines
     print(f"{src.description}; model {det.name} ({args.backend}, input {det.spec.input_size} px, "
-          f"{det.spec.channels}); threshold {args.threshold}", file=sys.stderr)
+          f"{det.spec.channels}, crop {det.spec.crop or 'none'}); threshold {args.threshold}", file=sys.stderr)
     log, log_b = LatencyLog(), LatencyLog()
     n = 0
     t0 = time.perf_counter()

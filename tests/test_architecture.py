@@ -11,6 +11,7 @@ import ast
 from pathlib import Path
 
 from tests.helpers.cli import ROOT
+from tests.helpers.sources import project_files
 
 PACKAGES = ("models", "data", "utils", "tests")
 TOP_LEVEL = ("main", "realtime")
@@ -43,9 +44,8 @@ def _module_name(path: Path) -> str:
 
 def project_modules() -> dict[str, Path]:
     mods = {}
-    for pkg in PACKAGES:
-        for p in sorted((ROOT / pkg).rglob("*.py")):
-            mods[_module_name(p)] = p
+    for p in project_files(*(f"{pkg}/*.py" for pkg in PACKAGES)):
+        mods[_module_name(p)] = p
     for name in TOP_LEVEL:
         if (ROOT / f"{name}.py").is_file():
             mods[name] = ROOT / f"{name}.py"

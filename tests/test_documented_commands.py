@@ -7,6 +7,7 @@ from __future__ import annotations
 import re
 
 from tests.helpers.cli import ROOT
+from tests.helpers.sources import project_files
 
 COMMAND = re.compile(r"python3? -m ([A-Za-z_][\w.]*)|\"-m\", \"([A-Za-z_][\w.]*)\"")
 OTHERS = ("pytest", "pip", "venv", "torch.distributed.run")  # not the project's
@@ -14,14 +15,10 @@ OTHERS = ("pytest", "pip", "venv", "torch.distributed.run")  # not the project's
 
 def documented_commands() -> dict[str, set[str]]:
     """Module -> the files naming it in a ``python -m`` command."""
-    files = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "docs").glob("*.py")),
-             ROOT / "data" / "get_dataset.sh",
-             ROOT / "checkpoints" / "get_weights.sh", ROOT / ".ci" / "run", *sorted((ROOT / "tests").rglob("*.py")),
-             *sorted((ROOT / "utils" / "ros_launch").iterdir())]
+    files = project_files("README.md", "docs/*.md", "docs/*.py", "data/get_dataset.sh", "checkpoints/get_weights.sh",
+                          ".ci/run", "tests/*.py", "utils/ros_launch/*")
     found: dict[str, set[str]] = {}
     for f in files:
-        if not f.is_file():
-            continue
         for shell, listed in COMMAND.findall(f.read_text(encoding="utf-8", errors="replace")):
             found.setdefault((shell or listed).rstrip("."), set()).add(str(f.relative_to(ROOT)))
     return {m: v for m, v in found.items() if m.split(".")[0] not in OTHERS and m not in OTHERS}

@@ -15,6 +15,7 @@ from packaging.requirements import Requirement
 from packaging.version import Version
 
 from tests.helpers.cli import ROOT
+from tests.helpers.sources import project_files
 
 LOCAL = {"data", "utils", "models", "tests", "main", "realtime", "docs"}
 # ROS's Python packages come from the system's ROS install (apt, .ci/run), not from pip; data/capture/ros_client.py
@@ -60,17 +61,8 @@ def _imports(path: Path) -> set[str]:
 
 
 def _project_files() -> list[Path]:
-    """The project's Python files: tracked and untracked ones git does not ignore, else the working tree's."""
-    import subprocess
-
-    try:
-        out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "*.py"], cwd=ROOT,
-                             capture_output=True, text=True, check=True)
-        return [ROOT / f for f in out.stdout.splitlines() if (ROOT / f).is_file()]
-    except (OSError, subprocess.CalledProcessError):
-        skip = {"results", "checkpoints", "output", "logs", "site-packages"}
-        return [p for p in ROOT.rglob("*.py") if not any(d in skip or (d.startswith(".") and d != ".ci")
-                                                          for d in p.relative_to(ROOT).parts[:-1])]
+    """The project's Python files (tests/helpers/sources.py: never a virtualenv, a dataset or a cache)."""
+    return project_files("*.py")
 
 
 @functools.cache

@@ -260,22 +260,29 @@ def build_parser(description: str = "Corner detection of deformable fabric (stac
     """Parser with one flag per setting, grouped by section in ``--help``."""
     p = Parser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     groups = {s: p.add_argument_group(SECTION_TITLES[s]) for s in SECTIONS}
-    for name, (section, f) in FLAGS.items():
-        default = f.default
-        kw: dict = {"default": default, "help": f.metadata["help"]}
-        if isinstance(default, bool):
-            # a bare `--debug` / `--skip_bad` means True; `--flag False` still works
-            kw.update(type=str2bool, metavar="BOOL", nargs="?", const=True)
-        elif isinstance(default, int):
-            kw["type"] = int
-        elif isinstance(default, float):
-            kw["type"] = float
-        else:
-            kw["type"] = str
-        if f.metadata["choices"]:
-            kw["choices"] = f.metadata["choices"]
-        groups[section].add_argument(f"--{name}", **kw)
+    for name, (section, _) in FLAGS.items():
+        groups[section].add_argument(f"--{name}", **flag_kwargs(name))
     return p
+
+
+def flag_kwargs(name: str) -> dict:
+    """``add_argument`` keywords of one setting's flag (type, default, help, choices), from its field: the same
+    flag in another entry point (realtime.py's ``--crop``) is this one, not a copy that can drift."""
+    f = FLAGS[name][1]
+    default = f.default
+    kw: dict = {"default": default, "help": f.metadata["help"]}
+    if isinstance(default, bool):
+        # a bare `--debug` / `--skip_bad` means True; `--flag False` still works
+        kw.update(type=str2bool, metavar="BOOL", nargs="?", const=True)
+    elif isinstance(default, int):
+        kw["type"] = int
+    elif isinstance(default, float):
+        kw["type"] = float
+    else:
+        kw["type"] = str
+    if f.metadata["choices"]:
+        kw["choices"] = f.metadata["choices"]
+    return kw
 
 
 def parse_config(argv: list[str] | None = None) -> tuple[Config, set[str]]:

@@ -252,21 +252,30 @@ def _ort_providers(ort) -> list[str]:
     return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in have]
 
 
-def load_checkpoint_model(ckpt: str | Path, input_size: int = 0) -> tuple[torch.nn.Module, InputSpec]:
+def load_checkpoint_model(ckpt: str | Path, input_size: int = 0, crop: str = "") -> tuple[torch.nn.Module, InputSpec]:
     """Model with the checkpoint's weights and the preprocessing stored with it.
 
     ``input_size`` > 0 runs the network at that input instead of the one it was trained at (the hourglass is
-    fully convolutional; docs/results.md measures what a larger input gives)."""
+    fully convolutional; docs/results.md measures what a larger input gives). ``crop`` (``--crop``'s text:
+    ``top,left,height,width`` or ``none``; empty: the checkpoint's) crops the frames with another box. Both are
+    checked as ``main.py --train False`` checks them: as given, then with what the checkpoint stores."""
     from utils.builders import load_for_inference
-    from utils.config import Config, validate_config
+    from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
 
     cfg = Config.of(train=False)  # an inference: the training-only checks must not judge the size
     given = set()
     if input_size:
         cfg.set("input_size", int(input_size))
         given.add("input_size")
-        validate_config(cfg)  # the one place that knows the smallest size: a ConfigError, one line
+    if crop:
+        cfg.set("crop", str(crop))
+        given.add("crop")
+    if given:
+        validate_config(cfg)  # the flags as given (main.py's parse_config): a ConfigError, one line naming the flag
     model, _ = load_for_inference(str(ckpt), cfg, given)
+    # what the checkpoint brought (a stored crop that no frame fits): one line naming the checkpoint, as in
+    # main.py's evaluation (utils.training.evaluate.load_evaluator)
+    validate_config(cfg, {k: f"from {ckpt}" for k in (*MODEL_KEYS, *DATA_KEYS) if k not in given})
     return model, InputSpec.from_data_config(cfg.data_config())
 
 
@@ -301,16 +310,17 @@ class CornerDetector:
     @classmethod
     def from_checkpoint(cls, ckpt: str | Path, *, backend: str = "torch", onnx_path: str | Path | None = None,
                         precision: str = "fp32", device: str = "cpu", compile: bool = False,
-                        input_size: int = 0, **kw) -> CornerDetector:
+                        input_size: int = 0, crop: str = "", **kw) -> CornerDetector:
         """Detector from a checkpoint (torch) or a checkpoint plus its ONNX export (onnx).
 
         ``compile`` (torch backend): ``torch.compile`` the folded model; a slow first frame, faster after.
         ``input_size`` > 0: the network input instead of the checkpoint's (an ONNX export must have it too).
+        ``crop``: ``--crop``'s text, the frames' crop box instead of the checkpoint's (empty: the checkpoint's).
         """
         from utils.runtime import pick_device
 
         dev = pick_device(device)
-        model, spec = load_checkpoint_model(ckpt, input_size)
+        model, spec = load_checkpoint_model(ckpt, input_size, crop)
         if backend == "torch":
             net = torch_network(model, choose_precision(precision, dev), dev, compile=compile)
         elif backend == "onnx":

@@ -4,6 +4,7 @@
   ROS_PACKAGE_PATH=$PWD/utils/ros_launch:$ROS_PACKAGE_PATH roslaunch towel_corners towel_corners.launch
   ... start_camera:=true       also start the Xtion (needs the openni2_launch package)
   ... camera:=xtion            the camera's namespace (topics /xtion/depth_registered/image_raw, ...)
+  ... crop:=none               the whole frame instead of the checkpoint's crop box (or crop:=TOP,LEFT,H,W)
   ... python:=/path/to/venv/bin/python   the Python that has the project's requirements
 -->
 <launch>
@@ -13,6 +14,7 @@
   <arg name="start_camera" default="false" />
   <arg name="threshold" default="0.3" />
   <arg name="camera_timeout" default="2.0" />
+  <arg name="crop" default="" doc="crop box of the 640x480 frames, top,left,height,width, or none (default: the checkpoint's)" />
   <arg name="extra" default="" doc="more realtime.py flags, e.g. '--compile' or '--rgb_topic none'" />
 
   <include if="$(arg start_camera)" file="$(find openni2_launch)/launch/openni2.launch">
@@ -25,5 +27,5 @@
         launch-prefix="$(arg python)"
         args="--ckpt $(arg ckpt) --source ros --publish --display off --jsonl /dev/null
               --depth_topic /$(arg camera)/depth_registered/image_raw --rgb_topic /$(arg camera)/rgb/image_raw
-              --threshold $(arg threshold) --camera_timeout $(arg camera_timeout) $(arg extra)" />
+              --threshold $(arg threshold) --camera_timeout $(arg camera_timeout) --crop=$(arg crop) $(arg extra)" />
 </launch>

@@ -1,6 +1,6 @@
 """ROS 2: the towel corner detector on an Xtion's topics (openni2_camera), publishing grasp points.
 
-    ros2 launch utils/ros_launch/towel_corners.launch.py [ckpt:=PATH] [camera:=camera] [python:=python3]
+    ros2 launch utils/ros_launch/towel_corners.launch.py [ckpt:=PATH] [camera:=camera] [python:=python3] [crop:=none]
 
 The ROS 2 openni2_camera driver (``ros2 launch openni2_camera camera_only.launch.py``, with
 ``depth_registration: true``) publishes the registered depth on ``/camera/depth/image_raw`` and its
@@ -25,10 +25,12 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("camera", default_value="camera"),
         DeclareLaunchArgument("python", default_value="python3"),
         DeclareLaunchArgument("threshold", default_value="0.3"),
+        # empty: the checkpoint's crop box (realtime.py reads an empty --crop= as not given)
+        DeclareLaunchArgument("crop", default_value=""),
         ExecuteProcess(
             cmd=[arg("python"), str(ROOT / "realtime.py"), "--ckpt", arg("ckpt"), "--source", "ros", "--publish",
                  "--display", "off", "--jsonl", "/dev/null",
                  "--depth_topic", ["/", camera, "/depth/image_raw"], "--rgb_topic", ["/", camera, "/rgb/image_raw"],
-                 "--threshold", arg("threshold")],
+                 "--threshold", arg("threshold"), ["--crop=", arg("crop")]],
             output="screen", sigterm_timeout="2", sigkill_timeout="2"),
     ])

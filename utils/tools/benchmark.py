@@ -401,6 +401,83 @@ def bench_loader(args, rows: list[Row], rates: dict, tmp: Path) -> None:
                             {"ratio_to_training": ratio}))
 
 
+def bench_throughput(args, rows: list[Row], tmp: Path) -> None:
+    """Training samples per second of the shipped recipe (256 px, 128 features, batch 4, the wide augmentations),
+    the whole loop (reading, augmentation, step) on generated wide samples, in two settings taking turns:
+
+    - old: how the shipped model's rounds trained, ``main.py``'s epoch loop (each batch's peaks scored for the
+      training log) on one thread, samples read in the training process;
+    - new: the campaign's (:mod:`utils.tools.campaign`): every core, channels_last, one loader process, no
+      training-batch scoring; both at ``--precision auto`` (bf16 where the CPU has native bf16, else fp32).
+    """
+    from torch.utils.data import DataLoader, Subset
+
+    from data.samples.dataset import CornerDataset, collate
+    from data.synthetic.generate import GenParams, generate
+    from utils.builders import data_config, make_loader
+    from utils.config import Config
+    from utils.training.campaign import train_step
+    from utils.training.epoch import EvalSettings, train_one_epoch
+
+    n, batch, size, feat = args.throughput_samples, RECIPE["batch"], RECIPE["input"], RECIPE["features"]
+    data = tmp / "throughput"
+    generate(data, GenParams(num=n + 2 * batch, seed=0, engine="procedural", profile="wide", val_fraction=0.0),
+             workers=1, progress=False)
+    cfg = Config.of(data_dir=str(data), input_size=size, sigma=10.0, channels="dec", depth_norm="plane",
+                    rotate=180.0, scale_aug=0.3, warp_aug=0.04, noise_aug=0.03, batch_size=batch, workers=0)
+    ds = CornerDataset(data / "train_dataset", data_config(cfg, train=True))
+    ds.set_epoch(1)
+    device = torch.device("cpu")
+    prec = resolve_precision("auto", device)
+    cores_all = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads_before = torch.get_num_threads()
+    warm, timed = Subset(ds, range(2 * batch)), Subset(ds, range(2 * batch, 2 * batch + n))
+
+    def old() -> float:
+        from utils.runtime import memory_format
+
+        torch.set_num_threads(1)
+        mem = memory_format(prec, device)
+        model = build_model({**FULL_MODEL, "features": feat}, 3).to(memory_format=mem).train()
+        opt = torch.optim.RMSprop(model.parameters(), lr=1e-4)
+        kw = dict(precision=prec, stack_loss="all", ev=EvalSettings(), epoch=1, mem_format=mem, show_progress=False)
+        train_one_epoch(model, make_loader(warm, cfg, shuffle=False, device=device), opt, device, **kw)
+        t = time.perf_counter()
+        train_one_epoch(model, make_loader(timed, cfg, shuffle=False, device=device), opt, device, **kw)
+        return time.perf_counter() - t
+
+    def new() -> float:
+        torch.set_num_threads(cores_all)
+        mem = torch.channels_last
+        model = build_model({**FULL_MODEL, "features": feat}, 3).to(memory_format=mem).train()
+        opt = torch.optim.RMSprop(model.parameters(), lr=1e-4)
+        loader = DataLoader(Subset(ds, range(2 * batch + n)), batch_size=batch, num_workers=1, collate_fn=collate,
+                            prefetch_factor=4, multiprocessing_context="spawn")
+        t = None
+        for k, b in enumerate(loader):
+            if k == 2:  # the loader process has started and two steps warmed up
+                t = time.perf_counter()
+            train_step(model, opt, b, mem, prec)
+        return time.perf_counter() - t
+
+    ts: dict[str, list[float]] = {"old": [], "new": []}
+    try:
+        for _ in range(args.throughput_rounds):
+            ts["old"].append(old())
+            ts["new"].append(new())
+    finally:
+        torch.set_num_threads(threads_before)
+    rates = {}
+    for k, what in (("old", "the rounds' settings: main.py loop, 1 thread"),
+                    ("new", f"the campaign's: {cores_all} threads, channels_last, loader process")):
+        m = float(np.median(ts[k]))
+        rates[k] = n / m
+        rows.append(Row("training", f"throughput {k}", size, batch, prec, m / (n / batch) * 1e3, math_nan(),
+                        len(ts[k]), rates[k], "samples/s", f"{what}; {n} samples a round, wide recipe"))
+    rows.append(Row("training", "throughput new/old", size, batch, prec, math_nan(), math_nan(), len(ts["old"]),
+                    rates["new"] / rates["old"], "ratio", "samples/s of the campaign over the rounds' (target 2.0)"))
+
+
 def bench_peaks(args, rows: list[Row]) -> None:
     """Peak finding (torch NMS, batched; numpy reference) and scoring, per 495 heatmap."""
     from data.samples.targets import gaussian_heatmap
@@ -593,7 +670,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                    help="add torch.compile rows, ours and the peer (default: on, off with --quick)")
     p.add_argument("--only", default="", help="comma-separated sections to run (peak, inference, training, recipe, "
-                                               "data, memory, peaks; default all): a partial table")
+                                               "throughput, data, memory, peaks; default all): a partial table")
     p.add_argument("--sizes", dest="only_sizes", default="",
                    help="comma-separated inference inputs instead of the run's (e.g. 495)")
     p.add_argument("--_memprobe", default="", help=argparse.SUPPRESS)
@@ -606,9 +683,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if a.quick:
         a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 256], [256], 10, 10
         a.mem_precisions, a.mem_steps, a.loader_samples = ["bf16" if fast_bf16 else "fp32"], 2, 44
+        a.throughput_samples, a.throughput_rounds = 24, 1
     else:
         a.sizes, a.train_sizes, a.reps, a.train_reps = [495, 512, 256], [495, 256], 20, 10
         a.mem_precisions, a.mem_steps, a.loader_samples = ["fp32", "bf16"] if fast_bf16 else ["fp32"], 3, 44
+        a.throughput_samples, a.throughput_rounds = 48, 2
     if a.only_sizes:
         a.sizes = [int(v) for v in a.only_sizes.split(",")]
     a.sections = set(a.only.split(",")) if a.only else set(SECTIONS)
@@ -618,7 +697,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return a
 
 
-SECTIONS = ("peak", "inference", "training", "recipe", "data", "memory", "peaks")
+SECTIONS = ("peak", "inference", "training", "recipe", "throughput", "data", "memory", "peaks")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -654,6 +733,9 @@ def main(argv: list[str] | None = None) -> int:
         if want("recipe"):
             bench_recipe(args, device, rows)
         _progress(rows)
+        if want("throughput") and device.type == "cpu":
+            bench_throughput(args, rows, tmp)
+            _progress(rows)
         if device.type == "cpu":
             if want("data"):
                 bench_loader(args, rows, rates, tmp)

@@ -74,11 +74,12 @@ class Row:
     def slug(self) -> str:
         return f"{self.number:03d}_{self.factor}_{self.value}"
 
-    def gen_params(self, num: int):
-        """The generator's parameters: every sample in val_dataset/ (val_fraction 1)."""
+    def gen_params(self, num: int, seed: int | None = None):
+        """The generator's parameters: every sample in val_dataset/ (val_fraction 1); ``seed`` replaces the row's
+        own (a tuning set drawn like the row, :func:`data.synthetic.seeds.tuning_seed`)."""
         from data.synthetic.generate import GenParams
 
-        return GenParams(num=num, seed=self.seed, engine=self.engine, profile=self.profile,
+        return GenParams(num=num, seed=self.seed if seed is None else seed, engine=self.engine, profile=self.profile,
                          wide={k: v for k, v in self.wide}, val_fraction=1.0)
 
     def matches(self, sample: dict, params: dict | None = None) -> bool:
@@ -148,23 +149,24 @@ def generator_code_hash() -> str:
     return h.hexdigest()[:16]
 
 
-def row_record(row: Row, num: int) -> dict:
+def row_record(row: Row, num: int, seed: int | None = None) -> dict:
     """Everything a generated row depends on; a cached row is reused only when this is equal."""
     from data.synthetic.generate import GENERATOR_VERSION
 
-    return json.loads(json.dumps({"row": row.key, "number": row.number, "params": row.gen_params(num).to_dict(),
+    return json.loads(json.dumps({"row": row.key, "number": row.number,
+                                  "params": row.gen_params(num, seed).to_dict(),
                                   "generator_version": GENERATOR_VERSION, "code": generator_code_hash()}))
 
 
-def ensure_row(row: Row, num: int, cache: Path, workers: int = 1) -> tuple[Path, bool]:
+def ensure_row(row: Row, num: int, cache: Path, workers: int = 1, seed: int | None = None) -> tuple[Path, bool]:
     """The row's dataset folder in ``cache``, generated unless a complete one with equal parameters is there.
 
-    Returns (folder, whether it was generated now).
+    ``seed`` replaces the row's benchmark seed (a tuning set). Returns (folder, whether it was generated now).
     """
     from data.synthetic.generate import STATE_DIR, generate
 
     folder = Path(cache) / row.slug
-    want = row_record(row, num)
+    want = row_record(row, num, seed)
     rec_file = folder / ROW_FILE
     if rec_file.is_file() and (folder / "meta.json").is_file() and (folder / "val_dataset").is_dir():
         try:
@@ -181,7 +183,8 @@ def ensure_row(row: Row, num: int, cache: Path, workers: int = 1) -> tuple[Path,
     except (OSError, ValueError):
         resume = False
     _write_json(pending, want)
-    generate(folder, row.gen_params(num), workers=max(1, workers), force=not resume, resume=resume, progress=False)
+    generate(folder, row.gen_params(num, seed), workers=max(1, workers), force=not resume, resume=resume,
+             progress=False)
     _write_json(rec_file, want)
     pending.unlink()
     return folder, True
@@ -509,9 +512,10 @@ def run(args: argparse.Namespace) -> dict:
         generated += made
         names, other = row_selection(row, folder)
         r = evaluate_folder(col, folder / "val_dataset", names=names)
-        r["ckpt"] = ckpt
+        r["ckpt"] = shown(ckpt)
         entry = _row_entry(row, num, folder, {loo_column: r}, "loo", other)
-        entry.update(key=f"loo:{row.key}:{ckpt}", title=f"leave-one-out {row.key} ({Path(ckpt).name})", ckpt=ckpt)
+        entry.update(key=f"loo:{row.key}:{shown(ckpt)}", title=f"leave-one-out {row.key} ({Path(ckpt).name})",
+                     ckpt=shown(ckpt))
         out_rows.append(entry)
         bar.update(1)
     bar.close()
@@ -532,17 +536,18 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "benchmark": "utils.tools.generalization",
         "date": datetime.date.today().isoformat(),
-        "command": "python -m utils.tools.generalization " + " ".join(args.argv),
+        "command": command_line(args.argv),
         "quick": bool(args.quick), "num": num, "cache": shown(cache), "rows_generated_now": generated,
         "seeds": {"training_below": TRAIN_SEED_LIMIT, "benchmark_base": BENCHMARK_SEED_BASE,
                   "rule": "training sets use seeds < 100000; row k of the benchmark uses 900000 + k"},
         "targets": TARGETS,
-        "checkpoints": [{"label": c.label, "path": c.path, "device": str(c.evaluator.device),
+        "checkpoints": [{"label": c.label, "path": shown(c.path), "device": str(c.evaluator.device),
                          "precision": c.evaluator.precision, "data_config": c.evaluator.cfg.data_config(),
                          "trained_input_size": c.trained_input_size,
                          "peaks": "sub-pixel" if c.evaluator.ev.subpixel else "integer"}
                         for c in columns],
-        "loo": [{"ckpt": ckpt, "row": row.key, "column": loo_column, "input_size": col.evaluator.cfg.data.input_size,
+        "loo": [{"ckpt": shown(ckpt), "row": row.key, "column": loo_column,
+                 "input_size": col.evaluator.cfg.data.input_size,
                  "peaks": "sub-pixel" if col.evaluator.ev.subpixel else "integer"}
                 for (ckpt, row), col in zip(loo_specs, loo_cols)],
         "rows": out_rows, "summary": summary, "warnings": warnings,
@@ -550,12 +555,23 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def shown(path) -> str:
-    """A path as the report shows it: relative to the working folder when inside it (no machine's prefix)."""
+    """A path as the report shows it: relative to the project's root when inside it, else as given. The report's
+    commands run from the root, and a machine's own prefix (/home/NAME/clone/...) would make them another
+    machine's."""
     p = Path(path)
-    try:
-        return str(p.resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(p)
+    for absolute in (Path(os.path.abspath(p)), p.resolve()):  # as written, then with its links followed
+        try:
+            return absolute.relative_to(ROOT).as_posix()
+        except ValueError:
+            continue
+    return str(path)
+
+
+def command_line(argv: list[str]) -> str:
+    """The command as the report records it: the project's root left out of every path argument inside it
+    (``--ckpt /home/NAME/clone/x.pth``, ``--loo /home/NAME/clone/x.pth:sensor=...``), the rest as given."""
+    root = str(ROOT) + os.sep
+    return " ".join(["python -m utils.tools.generalization", *(a.replace(root, "") for a in argv)])
 
 
 def _seed_of(data_dir: Path):

@@ -417,16 +417,19 @@ def test_onnx_backend_refuses_an_export_of_other_weights(tmp_path, tiny_ckpt, on
     CornerDetector.from_checkpoint(tmp_path / "fp16.pth", backend="onnx", onnx_path=onnx_model)
 
 
-def test_bf16_precision_runs_close_to_fp32(tiny_ckpt, device):
-    from utils.runtime import cpu_has_fast_bf16
+def test_bf16_precision_runs_close_to_fp32(tiny_ckpt, device, monkeypatch):
+    """--precision bf16 against fp32 on one frame, on every machine. A CPU without native bf16 would run fp32 instead
+    (choose_precision: emulated bf16 is slower), so the test keeps bf16 there: emulated, slower, rounded the same."""
+    from utils import runtime
 
-    if not cpu_has_fast_bf16():
-        pytest.skip("no native bf16 on this CPU")
+    monkeypatch.setattr(runtime, "cpu_has_fast_bf16", lambda: True)
     depth = np.full(FRAME_SHAPE, 1.0, np.float32)
     depth[200:300, 250:400] = 0.95
     a = CornerDetector.from_checkpoint(tiny_ckpt, precision="fp32", device=device.type).detect(depth).heat.cpu()
     b = CornerDetector.from_checkpoint(tiny_ckpt, precision="bf16", device=device.type).detect(depth).heat.cpu()
     assert b.dtype == torch.float32 and torch.isfinite(b).all()
+    # bf16's 8 mantissa bits moved the tiny model's heatmap by 2.3% of its maximum (autocast, emulated, on an AVX2
+    # EPYC); 5% allows for other CPUs' kernels, and a wrong path is off by far more
     assert float((a - b).abs().max()) < 0.05 * float(a.abs().max()) + 1e-3
     assert not torch.equal(a, b)  # bf16 really ran: not the fp32 model compared with itself
 

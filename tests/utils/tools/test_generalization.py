@@ -14,6 +14,7 @@ import torch
 
 from data.synthetic.seeds import TRAIN_SEED_LIMIT, is_benchmark_seed, is_training_seed
 from tests.helpers.cli import ROOT
+from tests.helpers.sources import project_files
 from utils.builders import model_from_config
 from utils.checkpoint import save_checkpoint
 from utils.config import Config
@@ -85,9 +86,22 @@ def test_row_seeds_are_disjoint_from_training_seeds():
     assert len({r.key for r in gb.ROWS}) == len(gb.ROWS)
     # every training set the project documents or scripts uses a training seed
     found = []
-    for p in [ROOT / "README.md", ROOT / "data" / "get_dataset.sh", *sorted((ROOT / "docs").glob("*.md"))]:
+    for p in project_files("README.md", "data/get_dataset.sh", "docs/*.md"):
         found += [int(m) for m in re.findall(r"--seed[ =](\d+)", p.read_text())]
     assert found and all(is_training_seed(s) for s in found)
+
+
+def test_report_paths_inside_the_project_are_relative_to_its_root(tmp_path, monkeypatch):
+    """The report's command and paths name no machine's prefix, wherever the tool ran from (results/ is shared)."""
+    monkeypatch.chdir(tmp_path)  # not the root: paths relative to the working folder would stay absolute
+    assert gb.shown(gb.default_cache()) == ".cache/generalization"
+    assert gb.shown(ROOT / "checkpoints" / "best_ckpt" / "model.pth") == "checkpoints/best_ckpt/model.pth"
+    assert gb.shown(tmp_path / "x.pth") == str(tmp_path / "x.pth")  # outside the project: as given
+    assert gb.shown("rel/x.pth") == "rel/x.pth"
+    argv = ["--ckpt", str(ROOT / "checkpoints" / "a.pth"), "--loo", f"{ROOT}/l.pth:sensor=time_of_flight",
+            "--cache", str(tmp_path)]
+    assert gb.command_line(argv) == ("python -m utils.tools.generalization --ckpt checkpoints/a.pth "
+                                     f"--loo l.pth:sensor=time_of_flight --cache {tmp_path}")
 
 
 def test_cached_row_is_reused_and_a_changed_parameter_regenerates(tmp_path):

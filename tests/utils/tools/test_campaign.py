@@ -1,0 +1,134 @@
+"""The training campaign command: start, resume from the committed state, refuse what contradicts it, score."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.helpers.checkpoints import tiny_checkpoint
+from utils.tools import campaign as cp
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def _args(tmp: Path, *extra: str) -> list[str]:
+    return ["--state", str(tmp / "state"), "--work", str(tmp / "work"), "--tuning", str(tmp / "tuning"),
+            "--curve", str(tmp / "curve.csv"), "--data_dir", str(tmp / "data"), "--workers", "0",
+            "--threads", "1", "--log_every", "1", *extra]
+
+
+NEW = ("--chunk", "6,0,2", "--passes", "2", "--no-evaluate", "--lr", "0.05")  # a rate that moves in 8 steps
+
+
+@pytest.fixture
+def init(tmp_path) -> Path:
+    return tiny_checkpoint(tmp_path / "tiny.pth")
+
+
+def _state(tmp: Path) -> dict:
+    return torch.load(tmp / "state" / "state.pth", weights_only=True)
+
+
+def test_two_runs_go_on_where_one_stopped(tmp_path, init) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert cp.main(_args(a, "--init", str(init), "--minutes", "30", "--max_steps", "5", *NEW)) == 0
+    s1 = _state(a)
+    assert (s1["samples_seen"], s1["step"], s1["position"]) == (20, 5, {"chunk": 1, "pass_": 0, "offset": 4})
+    # two batches per pass of 8: chunk 0 passes 0 and 1 (4 steps), then chunk 1's first batch
+    assert cp.main(_args(a, "--minutes", "30", "--max_steps", "3", "--no-evaluate")) == 0
+    s2 = _state(a)
+    assert cp.main(_args(b, "--init", str(init), "--minutes", "30", "--max_steps", "8", *NEW)) == 0
+    whole = _state(b)
+    assert (s2["samples_seen"], s2["step"], s2["position"]) == (whole["samples_seen"], whole["step"],
+                                                                 whole["position"])
+    assert [r["samples"] for r in s2["runs"]] == [20, 12] and s2["cpu_seconds"] > s1["cpu_seconds"] > 0
+    # training moved the weights and their average, which lags them
+    start = torch.load(init, weights_only=True)["model_state_dict"]
+    name = "stacks.0.score.weight"
+    w, e = s2["weights"][name].float(), s2["ema"][name].float()
+    assert s2["weights"][name].dtype == torch.float16
+    assert not torch.allclose(w, start[name], atol=1e-3)
+    assert (e - start[name]).abs().sum() < (w - start[name]).abs().sum()
+    # chunk 0 is never read again: its files are gone, chunk 1's are there
+    assert not (a / "work" / "chunk00000").exists() and (a / "work" / "chunk00001" / "wide_proc").is_dir()
+
+
+def test_the_chunks_use_the_campaign_seeds(tmp_path, init) -> None:
+    assert cp.main(_args(tmp_path, "--init", str(init), "--minutes", "30", "--max_steps", "1", *NEW)) == 0
+    metas = {d.name: json.loads((d / "meta.json").read_text()) for d in (tmp_path / "work" / "chunk00000").iterdir()}
+    assert {k: m["seed"] for k, m in metas.items()} == {"wide_proc": 50_000, "rep_proc": 50_002}
+    assert metas["wide_proc"]["params"]["profile"] == "wide" and metas["rep_proc"]["params"]["profile"] == "report"
+
+
+def test_refusals_are_one_line(tmp_path, init, capsys) -> None:
+    assert cp.main(_args(tmp_path, "--init", str(init), "--minutes", "30", "--max_steps", "1", *NEW)) == 0
+    capsys.readouterr()
+    for argv, msg in ((_args(tmp_path, "--init", str(init), "--minutes", "1"), "a campaign is already there"),
+                      (_args(tmp_path, "--lr", "1e-3", "--minutes", "1"), "--lr is fixed when a campaign starts"),
+                      (_args(tmp_path), "--minutes M"),
+                      (_args(tmp_path / "new", "--init", str(init), "--minutes", "1", "--chunk", "8,1"),
+                       "--chunk 8,1: expected three counts"),
+                      (_args(tmp_path / "new", "--init", str(init), "--minutes", "1", "--tuning_rows", "nope"),
+                       "unknown row 'nope'"),
+                      (_args(tmp_path / "new", "--init", str(tmp_path / "missing.pth"), "--minutes", "1"),
+                       "checkpoint not found")):
+        assert cp.main(list(argv)) == 2
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1, err
+    (tmp_path / "bad" / "state").mkdir(parents=True)
+    (tmp_path / "bad" / "state" / "state.pth").write_bytes(b"PK\x03\x04 truncated")
+    assert cp.main(_args(tmp_path / "bad", "--minutes", "1")) == 2
+    err = capsys.readouterr().err
+    assert "not a readable campaign state" in err and err.count("\n") == 1
+
+
+def test_sigterm_saves_the_state(tmp_path, init) -> None:
+    cmd = [sys.executable, "-m", "utils.tools.campaign", *_args(tmp_path, "--init", str(init), "--minutes", "30",
+                                                                *NEW)]
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    out = []
+    for line in p.stdout:  # the first step's line says training runs; then stop it
+        out.append(line)
+        if "campaign: step 2 " in line:
+            p.send_signal(signal.SIGTERM)
+            break
+    rest, _ = p.communicate(timeout=120)
+    assert p.returncode == 130, "".join(out) + rest
+    assert "SIGTERM: saving the state" in rest
+    s = _state(tmp_path)
+    assert s["step"] >= 2 and s["samples_seen"] == 4 * s["step"] and len(s["runs"]) == 1
+
+
+def test_export_and_evaluation_score_the_average_on_tuning_seeds(tmp_path, init, tiny_dataset) -> None:
+    data = tiny_dataset(2, 3)
+    argv = _args(tmp_path, "--init", str(init), "--minutes", "30", "--max_steps", "2", "--chunk", "6,0,2",
+                 "--tuning_num", "2", "--tuning_rows", "clutter=off", "--eval_raw")
+    argv[argv.index("--data_dir") + 1] = str(data)
+    assert cp.main(argv) == 0
+    with open(tmp_path / "curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["weights"] for r in rows] == ["ema", "ema", "raw"]  # the start, then the run's average and raw
+    assert [int(r["samples_seen"]) for r in rows] == [0, 8, 8]
+    assert rows[0]["tuning_worst_row"] == "clutter=off" and rows[1]["default_recall"] != "nan"
+    assert float(rows[1]["core_hours"]) > 0 and rows[1]["cpu_flags"]
+    meta = json.loads(next((tmp_path / "tuning").glob("*clutter_off/meta.json")).read_text())
+    assert meta["seed"] == 80_052  # tuning seed of row 52, not its benchmark seed 900052
+    assert (tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    out = tmp_path / "export.pth"
+    assert cp.main(_args(tmp_path, "--export", str(out))) == 0
+    ck = torch.load(out, weights_only=True)
+    s = _state(tmp_path)
+    assert torch.equal(ck["model_state_dict"]["stacks.0.score.weight"], s["ema"]["stacks.0.score.weight"].float())
+    # the export is an ordinary checkpoint: main.py evaluates it
+    import main as cli
+
+    assert cli.main(["--train", "False", "--ckpt", str(out), "--data_dir", str(data)]) == 0

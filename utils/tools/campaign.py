@@ -1,0 +1,588 @@
+"""A training campaign: many CPU runs, on whatever machine is lent, added up into one model and one curve.
+
+``python -m utils.tools.campaign --minutes M [--init CKPT] [--state DIR] [--threads N]``
+
+- The first run starts a campaign from ``--init`` (default the shipped model) and evaluates it: the curve's first
+  point. Every later run resumes from ``DIR/state.pth`` (default ``checkpoints/campaign``: committed, under
+  10 MB), so a campaign's state lives in git and any session goes on where the last one stopped.
+- It trains until ``M`` minutes are used (an estimate of the closing evaluation kept back), on every core the
+  machine lends (``--threads 0``), in bf16 where the CPU has native bf16 (fp32 master weights) and fp32
+  elsewhere, on chunks of data generated as it goes from the campaign's seeds (``.cache/campaign``, never
+  committed); every ``--save_every`` minutes and on Ctrl-C or SIGTERM it saves the state.
+- It closes by evaluating the weights' moving average on the tuning sets (the benchmark's row definitions with
+  seeds 80000 + row, used by no training or benchmark set) and the default dataset's validation split, and appends
+  one line to ``results/campaign/curve.csv``; ``--plot`` redraws ``curve.png`` from it.
+- ``--export PATH`` writes the state's averaged weights as a checkpoint that ``main.py`` and every tool read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import io
+import json
+import math
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from data.files.atomic import atomic_write_bytes
+from data.files.errors import DatasetError, UserError
+from data.synthetic.seeds import campaign_seed, tuning_seed
+from utils.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from utils.training.campaign import (
+    STATE_FILE,
+    STATE_FORMAT,
+    CampaignError,
+    CampaignSettings,
+    Position,
+    ema_update,
+    next_batch,
+    pack,
+    train_step,
+    unpack,
+    warmup_lr,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_STATE = ROOT / "checkpoints" / "campaign"
+DEFAULT_WORK = ROOT / ".cache" / "campaign"
+DEFAULT_TUNING = ROOT / ".cache" / "tuning"
+DEFAULT_CURVE = ROOT / "results" / "campaign" / "curve.csv"
+# what the shipped model (checkpoints/best_ckpt/model.pth at 5bf678d) had seen: docs/results.md. The first model
+# (30 epochs of the default dataset's 312 samples) and the wide rounds (11 epochs of 7,272, then 6 of 10,272)
+SHIPPED_CORE_HOURS = 3.5
+SHIPPED_SAMPLES = 30 * 312 + 11 * 7272 + 6 * 10272
+CURVE_FIELDS = ("date", "machine", "cpu_flags", "threads", "precision", "run_minutes", "core_hours", "samples_seen",
+                "tuning_median_recall", "tuning_median_precision1", "tuning_worst_row", "tuning_worst_recall",
+                "default_recall", "default_precision1", "weights", "commit")
+EVAL_RESERVE_S = 300.0  # the closing evaluation's first estimate; later runs use the last one's measured time
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (generator workers)."""
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def cpu_flags() -> str:
+    """The flags that decide the training speed, among the CPU's."""
+    from utils.runtime import cpu_info_field
+
+    have = set((cpu_info_field("flags") or "").split())
+    return " ".join(f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in have) or "-"
+
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+# --- the state file -------------------------------------------------------------------------------------------
+def save_state(path: Path, state: dict, model: torch.nn.Module, ema: dict) -> None:
+    state = {**state, "weights": pack(model.state_dict()), "ema": pack(ema)}
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_state(path: Path) -> dict:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated or foreign file: torch raises many types
+        raise CampaignError(f"{path}: not a readable campaign state ({' '.join(str(e).split())[:200]})") from e
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise CampaignError(f"{path}: not a campaign state of format {STATE_FORMAT}")
+    return state
+
+
+def new_state(init: str, settings: CampaignSettings) -> dict:
+    ckpt = read_checkpoint(init)
+    for key in ("model_state_dict", "model_config", "data_config"):
+        if key not in ckpt:
+            raise CheckpointError(f"{init}: checkpoint has no {key}; a campaign starts from a trained model")
+    return {"format": STATE_FORMAT, "settings": settings.to_dict(), "init": shown(init),
+            "model_config": ckpt["model_config"], "data_config": ckpt["data_config"],
+            "weights": pack(ckpt["model_state_dict"]), "ema": pack(ckpt["model_state_dict"]),
+            "position": vars(Position()), "step": 0, "samples_seen": 0, "cpu_seconds": 0.0, "runs": [],
+            "last_eval_s": EVAL_RESERVE_S}
+
+
+def shown(path) -> str:
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
+
+
+def checkpoint_payload(state: dict, weights: str = "ema") -> dict:
+    """A checkpoint of the state's averaged (or raw) weights in fp32 that ``main.py`` evaluates or fine-tunes."""
+    s = CampaignSettings.from_dict(state["settings"])
+    cfg = {"train": {"batch_size": s.batch_size, "lr": s.lr, "seed": s.seed, "stack_loss": s.stack_loss},
+           "data": {"rotate": s.rotate, "scale_aug": s.scale_aug, "warp_aug": s.warp_aug, "noise_aug": s.noise_aug}}
+    return {"epoch": int(state["step"]), "model_state_dict": unpack(state[weights]),
+            "model_config": state["model_config"], "data_config": state["data_config"], "config": cfg,
+            "history": [], "best_score": float("nan"), "loss": float("nan"),
+            "campaign": {"samples_seen": total_samples(state), "core_hours": total_core_hours(state),
+                         "weights": weights}}
+
+
+def total_samples(state: dict) -> int:
+    return int(state["settings"]["init_samples"]) + int(state["samples_seen"])
+
+
+def total_core_hours(state: dict) -> float:
+    return float(state["settings"]["init_core_hours"]) + float(state["cpu_seconds"]) / 3600.0
+
+
+# --- the data -------------------------------------------------------------------------------------------------
+def chunk_sets(settings: CampaignSettings, chunk: int) -> list[tuple[str, object]]:
+    """Chunk ``chunk``'s generated sets: (folder name, generator parameters)."""
+    from data.synthetic.generate import GenParams
+
+    out = []
+    for part, (name, num, engine, profile) in enumerate((("wide_proc", settings.chunk_wide, "procedural", "wide"),
+                                                         ("wide_phys", settings.chunk_physics, "physics", "wide"),
+                                                         ("rep_proc", settings.chunk_report, "procedural", "report"))):
+        if num > 0:
+            out.append((name, GenParams(num=num, seed=campaign_seed(chunk, part), engine=engine, profile=profile,
+                                        val_fraction=0.0)))
+    return out
+
+
+def _complete(folder: Path, params) -> bool:
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("params") == json.loads(json.dumps(params.to_dict()))
+
+
+def chunk_ready(work: Path, settings: CampaignSettings, chunk: int) -> bool:
+    return all(_complete(work / f"chunk{chunk:05d}" / name, params) for name, params in chunk_sets(settings, chunk))
+
+
+def ensure_chunk(work: Path, settings: CampaignSettings, chunk: int, workers: int) -> list[Path]:
+    """The training folders of a chunk, generated now where they are not complete (an interrupted set resumes)."""
+    from data.synthetic.generate import STATE_DIR, generate
+
+    folders = []
+    for name, params in chunk_sets(settings, chunk):
+        folder = work / f"chunk{chunk:05d}" / name
+        if not _complete(folder, params):
+            resume = (folder / STATE_DIR / "run.json").is_file()
+            print(f"campaign: generating chunk {chunk} {name} ({params.num} samples, seed {params.seed})", flush=True)
+            generate(folder, params, workers=workers, force=not resume, resume=resume, progress=False)
+        folders.append(folder / "train_dataset")
+    return folders
+
+
+def drop_chunks_before(work: Path, chunk: int) -> None:
+    """Chunks already trained on are never read again: their files go (the seeds make them again if needed)."""
+    import shutil
+
+    for d in work.glob("chunk*"):
+        num = d.name[len("chunk"):]
+        if num.isdigit() and int(num) < chunk:
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def chunk_dataset(folders: list[Path], state: dict, settings: CampaignSettings):
+    """The chunk's sets as one dataset, read with the checkpoint's preprocessing and the recipe's augmentations."""
+    from torch.utils.data import ConcatDataset
+
+    from data.samples.dataset import CornerDataset
+    from utils.builders import data_config
+    from utils.config import Config
+
+    cfg = Config.of(**state["data_config"], rotate=settings.rotate, scale_aug=settings.scale_aug,
+                    warp_aug=settings.warp_aug, noise_aug=settings.noise_aug, seed=settings.seed)
+    parts = [CornerDataset(f, data_config(cfg, train=True)) for f in folders]
+    return ConcatDataset(parts), parts
+
+
+# --- a run ----------------------------------------------------------------------------------------------------
+class Stop(Exception):
+    pass
+
+
+def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
+    """Train until the run's time is used; returns the state (saved)."""
+    from torch.utils.data import DataLoader
+
+    from data.samples.dataset import collate
+    from utils.builders import model_from_dict
+    from utils.runtime import memory_format, resolve_precision
+
+    settings = CampaignSettings.from_dict(state["settings"])
+    cpu0 = cpu_seconds()
+    device = torch.device("cpu")
+    precision = resolve_precision(args.precision, device)
+    mem = torch.channels_last if args.channels_last else memory_format(precision, device)
+    model = model_from_dict(state["model_config"])
+    model.load_state_dict(unpack(state["weights"]))
+    model = model.to(memory_format=mem).train()
+    ema = {k: v.float() if v.is_floating_point() else v.clone() for k, v in unpack(state["ema"]).items()}
+    opt = torch.optim.RMSprop(model.parameters(), lr=settings.lr)
+    pos = Position(**state["position"])
+    budget = args.minutes * 60.0 - float(state.get("last_eval_s", EVAL_RESERVE_S)) * (1.0 if args.evaluate else 0.0)
+    run = {"start": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine(), "threads":
+           torch.get_num_threads(), "precision": precision, "samples": 0, "steps": 0, "from": vars(pos)}
+    print(f"campaign: run from chunk {pos.chunk} pass {pos.pass_} sample {pos.offset}, {total_samples(state):,} "
+          f"samples and {total_core_hours(state):.2f} core-hours so far; {torch.get_num_threads()} threads, "
+          f"precision {precision}, {args.minutes:g} min", flush=True)
+    stopping = {"why": ""}
+
+    def on_signal(signum, _frame):
+        stopping["why"] = signal.Signals(signum).name
+        raise Stop
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    last_save, step_in_run, losses = time.time(), 0, []
+    # the state describes a batch boundary only once the optimizer has stepped: counters move after the step
+    try:
+        while time.time() - t0 < budget:
+            if not chunk_ready(Path(args.work), settings, pos.chunk):
+                # generating a chunk that no step of this run would use is wasted: stop before it
+                if time.time() - t0 + float(state.get("last_gen_s", 0.0)) + 60 > budget:
+                    break
+                t_gen = time.time()
+                ensure_chunk(Path(args.work), settings, pos.chunk, workers=cores())
+                state["last_gen_s"] = time.time() - t_gen
+            folders = ensure_chunk(Path(args.work), settings, pos.chunk, workers=cores())
+            drop_chunks_before(Path(args.work), pos.chunk)
+            ds, parts = chunk_dataset(folders, state, settings)
+            if len(ds) != settings.chunk_size:
+                raise CampaignError(f"chunk {pos.chunk} holds {len(ds)} samples, not {settings.chunk_size}")
+            for p in parts:
+                p.set_epoch(pos.epoch(settings.passes))
+            order = next_batch(pos, settings.chunk_size, settings.chunk_size, settings.seed)
+            # spawn: a forked worker inherits the locks of OpenCV's and OpenMP's thread pools (see the generator)
+            loader = DataLoader(torch.utils.data.Subset(ds, order), batch_size=settings.batch_size,
+                                num_workers=args.workers, collate_fn=collate,
+                                prefetch_factor=4 if args.workers else None,
+                                multiprocessing_context="spawn" if args.workers else None)
+            this = (pos.chunk, pos.pass_)
+            t_log = time.time()  # the rate of a loss line counts training steps only, not generation
+            for batch in loader:
+                lr = warmup_lr(step_in_run, settings.lr)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                try:
+                    loss = train_step(model, opt, batch, mem, precision, settings.stack_loss)
+                except FloatingPointError as e:
+                    raise FloatingPointError(f"campaign: {e} at step {state['step']}") from e
+                ema_update(ema, model, settings.ema_decay)
+                n = batch["image"].shape[0]
+                pos = pos.advance(n, settings.chunk_size, settings.passes)
+                state["step"] += 1
+                state["samples_seen"] += n
+                run["samples"] += n
+                run["steps"] += 1
+                step_in_run += 1
+                losses.append(loss)
+                if step_in_run % args.log_every == 0:
+                    now = time.time()
+                    rate = len(losses) * settings.batch_size / max(now - t_log, 1e-9)
+                    print(f"campaign: step {state['step']} chunk {pos.chunk} loss {np.mean(losses):.5f} "
+                          f"({rate:.2f} samples/s, {(now - t0) / 60:.1f} min)", flush=True)
+                    t_log = now
+                    state.setdefault("loss_log", []).append([int(state["step"]), float(np.mean(losses))])
+                    losses = []
+                if time.time() - last_save > args.save_every * 60:
+                    _account(state, run, pos, cpu0)
+                    cpu0 = cpu_seconds()
+                    save_state(state_path, state, model, ema)
+                    last_save = time.time()
+                if args.max_steps and step_in_run >= args.max_steps:
+                    budget = 0.0
+                if time.time() - t0 >= budget or (pos.chunk, pos.pass_) != this:
+                    break
+    except Stop:
+        print(f"campaign: {stopping['why']}: saving the state", file=sys.stderr, flush=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        _account(state, run, pos, cpu0)
+        run["end"] = datetime.datetime.now().isoformat(timespec="seconds")
+        run["to"] = vars(pos)
+        state["runs"].append(run)
+        save_state(state_path, state, model, ema)
+    state["weights"], state["ema"] = pack(model.state_dict()), pack(ema)
+    print(f"campaign: saved {shown(state_path)}: {total_samples(state):,} samples, "
+          f"{total_core_hours(state):.2f} core-hours ({run['samples']} samples this run)", flush=True)
+    if stopping["why"]:
+        raise KeyboardInterrupt
+    return state
+
+
+def _account(state: dict, run: dict, pos: Position, cpu0: float) -> None:
+    used = cpu_seconds() - cpu0
+    state["cpu_seconds"] = float(state["cpu_seconds"]) + used
+    run["cpu_seconds"] = run.get("cpu_seconds", 0.0) + used
+    state["position"] = vars(pos)
+
+
+def machine() -> str:
+    from utils.runtime import cpu_model
+
+    return f"{cpu_model()} ({cores()} cores)"
+
+
+# --- evaluation and the curve ---------------------------------------------------------------------------------
+def evaluate_state(args, state: dict, weights: str = "ema") -> dict:
+    """Tuning median and worst row, and the default split, of the state's weights (the campaign's scores)."""
+    from utils.tools import generalization as gb
+
+    ckpt = Path(args.work) / f"eval_{weights}.pth"
+    save_checkpoint(ckpt, checkpoint_payload(state, weights))
+    col = gb.load_column(weights, str(ckpt), "cpu", args.precision, 4)
+    settings = CampaignSettings.from_dict(state["settings"])
+    keys = [k for k in settings.tuning_rows.split(",") if k]
+    rows = []
+    for row in [gb.ROW_BY_KEY[k] for k in keys] if keys else gb.ROWS:
+        num = settings.tuning_num
+        folder, made = gb.ensure_row(row, num, Path(args.tuning), workers=cores(), seed=tuning_seed(row.number))
+        names, _ = gb.row_selection(row, folder)
+        res = gb.evaluate_folder(col, folder / "val_dataset", names=names)
+        rows.append((row.key, res["recall"], res["precision1"]))
+        print(f"campaign: tuning {row.key}: recall {res['recall']:.1f} 1-precision {res['precision1']:.1f}"
+              + (" (generated)" if made else ""), flush=True)
+    summary = gb.column_summary(rows)
+    out = {"tuning_median_recall": summary["median_recall"], "tuning_median_precision1":
+           summary["median_precision1"], "tuning_worst_row": summary["worst_row"],
+           "tuning_worst_recall": summary["worst_recall"], "rows": rows}
+    default = Path(args.data_dir) / "val_dataset"
+    if default.is_dir():
+        res = gb.evaluate_folder(col, default)
+        out["default_recall"], out["default_precision1"] = res["recall"], res["precision1"]
+    else:
+        print(f"campaign: {shown(default)} not found (bash data/get_dataset.sh makes it); its columns stay empty",
+              file=sys.stderr)
+        out["default_recall"] = out["default_precision1"] = float("nan")
+    return out
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def append_curve(path: Path, state: dict, scores: dict, run_minutes: float, weights: str) -> dict:
+    last = state["runs"][-1] if state["runs"] else {}
+    line = {"date": datetime.datetime.now().isoformat(timespec="minutes"), "machine": machine(),
+            "cpu_flags": cpu_flags(), "threads": last.get("threads", torch.get_num_threads()),
+            "precision": last.get("precision", ""), "run_minutes": f"{run_minutes:.1f}",
+            "core_hours": f"{total_core_hours(state):.3f}", "samples_seen": total_samples(state),
+            **{k: (f"{v:.2f}" if isinstance(v, float) else v) for k, v in scores.items() if k in CURVE_FIELDS},
+            "weights": weights, "commit": git_commit()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = not path.exists()
+    text = io.StringIO()
+    w = csv.DictWriter(text, fieldnames=CURVE_FIELDS, lineterminator="\n")
+    if new:
+        w.writeheader()
+    w.writerow(line)
+    with open(path, "a") as f:  # appending one whole line: a crash leaves the earlier lines intact
+        f.write(text.getvalue())
+    print(f"campaign: appended to {shown(path)}: " + ", ".join(f"{k} {line[k]}" for k in
+          ("core_hours", "samples_seen", "tuning_median_recall", "tuning_worst_recall", "default_recall",
+           "default_precision1")), flush=True)
+    return line
+
+
+def read_curve(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def plot_curve(csv_path: Path, png_path: Path) -> bool:
+    """Tuning median and worst row against core-hours and samples seen (log axes); False without matplotlib."""
+    rows = [r for r in read_curve(csv_path) if r.get("weights", "ema") == "ema"]
+    if not rows:
+        return False
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed (pip install -r requirements-dev.txt); curve.png not drawn",
+              file=sys.stderr)
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, label in ((axes[0], "core_hours", "core-hours of training"),
+                           (axes[1], "samples_seen", "training samples seen")):
+        x = [float(r[key]) for r in rows]
+        for col, name, style in (("tuning_median_recall", "tuning median recall", "o-"),
+                                 ("tuning_worst_recall", "tuning worst row", "s--"),
+                                 ("default_recall", "default split recall", "^:")):
+            y = [float(r[col]) if r.get(col) not in ("", None) else math.nan for r in rows]
+            ax.plot(x, y, style, label=name)
+        ax.set_xscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("recall (%)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle("training campaign: what more compute buys")
+    fig.tight_layout()
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(png_path, buf.getvalue())
+    return True
+
+
+# --- the command ----------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    d = CampaignSettings()
+    ap = argparse.ArgumentParser(prog="python -m utils.tools.campaign", description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=0.0, help="length of this run, its closing evaluation included")
+    ap.add_argument("--state", default=str(DEFAULT_STATE), help="folder of the campaign's state.pth (committed)")
+    ap.add_argument("--init", default="", help="checkpoint a new campaign starts from (default: the shipped model)")
+    ap.add_argument("--work", default=str(DEFAULT_WORK), help="generated chunks and evaluation files (not committed)")
+    ap.add_argument("--tuning", default=str(DEFAULT_TUNING), help="folder of the generated tuning sets")
+    ap.add_argument("--data_dir", default=str(ROOT / "data"), help="default dataset: its val split is scored")
+    ap.add_argument("--curve", default=str(DEFAULT_CURVE), help="curve.csv to append to (curve.png beside it)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: every core the machine lends)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="data loader processes (0: in the training process; 1 overlaps loading with the maths)")
+    ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
+                    help="auto: bf16 where the CPU has native bf16, else fp32")
+    ap.add_argument("--channels_last", action=argparse.BooleanOptionalAction, default=True,
+                    help="channels_last memory format (bf16 always uses it; in fp32 on 2 threads it measured faster)")
+    ap.add_argument("--save_every", type=float, default=5.0, help="minutes between state saves")
+    ap.add_argument("--log_every", type=int, default=50, help="steps between loss lines")
+    ap.add_argument("--max_steps", type=int, default=0, help="end the run after this many steps (0: --minutes only)")
+    ap.add_argument("--evaluate", action=argparse.BooleanOptionalAction, default=True,
+                    help="close the run with the tuning evaluation and a curve line")
+    ap.add_argument("--eval_raw", action="store_true", help="also score the raw (not averaged) weights")
+    ap.add_argument("--export", default="", metavar="PATH", help="write the state's averaged weights as a checkpoint")
+    ap.add_argument("--plot", action="store_true", help="only redraw curve.png from curve.csv")
+    ap.add_argument("--lr", type=float, default=d.lr, help="a new campaign's RMSprop learning rate")
+    ap.add_argument("--ema_decay", type=float, default=d.ema_decay, help="a new campaign's weight-average decay")
+    ap.add_argument("--batch_size", type=int, default=d.batch_size, help="a new campaign's batch size")
+    ap.add_argument("--chunk", default=f"{d.chunk_wide},{d.chunk_physics},{d.chunk_report}", metavar="W,P,R",
+                    help="a new campaign's chunk: wide procedural, wide physics and report-profile samples")
+    ap.add_argument("--passes", type=int, default=d.passes, help="a new campaign's passes through each chunk")
+    ap.add_argument("--tuning_num", type=int, default=d.tuning_num, help="a new campaign's samples per tuning row")
+    ap.add_argument("--tuning_rows", default=d.tuning_rows, help="a new campaign's tuning rows (benchmark row keys, "
+                                                                 "comma-separated; default every row)")
+    return ap
+
+
+# fixed when a campaign starts
+NEW_ONLY = ("lr", "ema_decay", "batch_size", "chunk", "passes", "tuning_num", "tuning_rows")
+
+
+def settings_of(args) -> CampaignSettings:
+    from utils.tools.generalization import ROW_BY_KEY
+
+    try:
+        w, p, r = (int(v) for v in args.chunk.split(","))
+    except ValueError:
+        raise CampaignError(f"--chunk {args.chunk}: expected three counts W,P,R (e.g. 800,100,100)") from None
+    if min(w, p, r) < 0 or w + p + r < args.batch_size:
+        raise CampaignError(f"--chunk {args.chunk}: counts must be >= 0 and add up to at least --batch_size")
+    rows = [k for k in args.tuning_rows.split(",") if k]
+    if bad := [k for k in rows if k not in ROW_BY_KEY]:
+        raise CampaignError(f"--tuning_rows: unknown row {bad[0]!r} (rows: {', '.join(ROW_BY_KEY)})")
+    for flag, v, lo in (("lr", args.lr, 0), ("batch_size", args.batch_size, 1), ("passes", args.passes, 1),
+                        ("tuning_num", args.tuning_num, 1)):
+        if not v >= lo or (flag == "lr" and v == 0):
+            raise CampaignError(f"--{flag} {v}: must be {'> 0' if flag == 'lr' else f'>= {lo}'}")
+    if not 0 <= args.ema_decay < 1:
+        raise CampaignError(f"--ema_decay {args.ema_decay}: must be in [0, 1)")
+    return CampaignSettings(lr=args.lr, ema_decay=args.ema_decay, batch_size=args.batch_size, passes=args.passes,
+                            chunk_wide=w, chunk_physics=p, chunk_report=r, tuning_num=args.tuning_num,
+                            tuning_rows=",".join(rows))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    curve, png = Path(args.curve), Path(args.curve).with_suffix(".png")
+    state_path = Path(args.state) / STATE_FILE
+    try:
+        if args.plot:
+            if not plot_curve(curve, png):
+                raise CampaignError(f"{shown(curve)}: no curve lines to draw")
+            print(f"wrote {shown(png)}")
+            return 0
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        else:
+            torch.set_num_threads(cores())
+        if args.export:
+            state = load_state(state_path)
+            save_checkpoint(args.export, checkpoint_payload(state))
+            print(f"wrote {args.export}: the averaged weights after {total_samples(state):,} samples, "
+                  f"{total_core_hours(state):.2f} core-hours")
+            return 0
+        if args.minutes <= 0:
+            raise CampaignError("--minutes M: how long this run may take (its closing evaluation included)")
+        given = {a.split("=")[0][2:] for a in argv if a.startswith("--")}
+        t_run = time.time()
+        if state_path.exists():
+            if args.init:
+                raise CampaignError(f"{shown(state_path)}: a campaign is already there; resume it without --init, "
+                                    f"or give another --state")
+            if clash := sorted(given & set(NEW_ONLY)):
+                raise CampaignError(f"--{clash[0]} is fixed when a campaign starts ({shown(state_path)} has its own)")
+            state = load_state(state_path)
+        else:
+            init = args.init or str(ROOT / "checkpoints" / "best_ckpt" / "model.pth")
+            settings = settings_of(args)
+            if not args.init:
+                settings.init_core_hours, settings.init_samples = SHIPPED_CORE_HOURS, SHIPPED_SAMPLES
+            state = new_state(init, settings)
+            state_path.parent.mkdir(parents=True, exist_ok=True)
+            save_state(state_path, state, _model_of(state), unpack(state["ema"]))
+            print(f"campaign: started {shown(state_path)} from {shown(init)}", flush=True)
+            if args.evaluate:  # the curve's first point: the weights it starts from
+                t_eval = time.time()
+                append_curve(curve, state, evaluate_state(args, state), 0.0, "ema")
+                state["last_eval_s"] = time.time() - t_eval
+        state = train_run(args, state, state_path, t_run)
+        if args.evaluate:
+            t_eval = time.time()
+            scores = evaluate_state(args, state)
+            append_curve(curve, state, scores, (time.time() - t_run) / 60, "ema")
+            if args.eval_raw:
+                append_curve(curve, state, evaluate_state(args, state, "weights"), (time.time() - t_run) / 60,
+                             "raw")
+            state["last_eval_s"] = time.time() - t_eval
+            save_state(state_path, state, _model_of(state, "weights"), unpack(state["ema"]))
+            plot_curve(curve, png)
+    except KeyboardInterrupt:
+        return 130
+    except (CampaignError, CheckpointError, DatasetError, UserError, OSError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _model_of(state: dict, key: str = "weights") -> torch.nn.Module:
+    from utils.builders import model_from_dict
+
+    m = model_from_dict(state["model_config"])
+    m.load_state_dict(unpack(state[key]))
+    return m
+
+
+if __name__ == "__main__":
+    sys.exit(main())
