@@ -63,7 +63,7 @@ SHIPPED_CORE_HOURS = 3.5
 SHIPPED_SAMPLES = 30 * 312 + 11 * 7272 + 6 * 10272
 CURVE_FIELDS = ("date", "machine", "cpu_flags", "threads", "precision", "run_minutes", "core_hours", "samples_seen",
                 "tuning_median_recall", "tuning_median_precision1", "tuning_worst_row", "tuning_worst_recall",
-                "default_recall", "default_precision1", "weights", "commit")
+                "default_recall", "default_precision1", "weights", "commit", "tuning_sets")
 EVAL_RESERVE_S = 300.0  # the closing evaluation's first estimate; later runs use the last one's measured time
 
 
@@ -338,24 +338,44 @@ def machine() -> str:
 
 
 # --- evaluation and the curve ---------------------------------------------------------------------------------
-def evaluate_state(args, state: dict, weights: str = "ema") -> dict:
-    """Tuning median and worst row, and the default split, of the state's weights (the campaign's scores)."""
+def tuning_sets(args, settings: CampaignSettings) -> tuple[list[tuple[object, Path, list[str]]], str]:
+    """The tuning sets (generated where missing or made by other generator code) and a fingerprint of them and of
+    the default split: points of the curve are comparable only where it is the same."""
+    import hashlib
+
     from utils.tools import generalization as gb
 
-    ckpt = Path(args.work) / f"eval_{weights}.pth"
-    save_checkpoint(ckpt, checkpoint_payload(state, weights))
-    col = gb.load_column(weights, str(ckpt), "cpu", args.precision, 4)
-    settings = CampaignSettings.from_dict(state["settings"])
     keys = [k for k in settings.tuning_rows.split(",") if k]
-    rows = []
+    sets, h = [], hashlib.sha256()
     for row in [gb.ROW_BY_KEY[k] for k in keys] if keys else gb.ROWS:
-        num = settings.tuning_num
-        folder, made = gb.ensure_row(row, num, Path(args.tuning), workers=cores(), seed=tuning_seed(row.number))
+        folder, made = gb.ensure_row(row, settings.tuning_num, Path(args.tuning), workers=cores(),
+                                     seed=tuning_seed(row.number))
+        if made:
+            print(f"campaign: generated the tuning set {row.key} ({settings.tuning_num} samples, seed "
+                  f"{tuning_seed(row.number)})", flush=True)
         names, _ = gb.row_selection(row, folder)
+        sets.append((row, folder, names))
+        h.update(f"{row.key}={json.loads((folder / 'meta.json').read_text()).get('fingerprint')};".encode())
+    meta = Path(args.data_dir) / "meta.json"
+    if meta.is_file():
+        try:
+            h.update(f"default={json.loads(meta.read_text()).get('fingerprint')}".encode())
+        except ValueError:
+            pass
+    return sets, h.hexdigest()[:12]
+
+
+def evaluate_checkpoint(args, ckpt: Path, sets, label: str) -> dict:
+    """Tuning median and worst row, and the default split, of one checkpoint (the campaign's scores)."""
+    from utils.tools import generalization as gb
+
+    col = gb.load_column(label, str(ckpt), "cpu", args.precision, 4)
+    rows = []
+    for row, folder, names in sets:
         res = gb.evaluate_folder(col, folder / "val_dataset", names=names)
         rows.append((row.key, res["recall"], res["precision1"]))
-        print(f"campaign: tuning {row.key}: recall {res['recall']:.1f} 1-precision {res['precision1']:.1f}"
-              + (" (generated)" if made else ""), flush=True)
+        print(f"campaign: {label} on tuning {row.key}: recall {res['recall']:.1f} 1-precision "
+              f"{res['precision1']:.1f}", flush=True)
     summary = gb.column_summary(rows)
     out = {"tuning_median_recall": summary["median_recall"], "tuning_median_precision1":
            summary["median_precision1"], "tuning_worst_row": summary["worst_row"],
@@ -371,6 +391,14 @@ def evaluate_state(args, state: dict, weights: str = "ema") -> dict:
     return out
 
 
+def evaluate_state(args, state: dict, weights: str = "ema", sets=None, fingerprint: str = "") -> dict:
+    if sets is None:
+        sets, fingerprint = tuning_sets(args, CampaignSettings.from_dict(state["settings"]))
+    ckpt = Path(args.work) / f"eval_{weights}.pth"
+    save_checkpoint(ckpt, checkpoint_payload(state, weights))
+    return {**evaluate_checkpoint(args, ckpt, sets, weights), "tuning_sets": fingerprint}
+
+
 def git_commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
@@ -379,23 +407,30 @@ def git_commit() -> str:
         return ""
 
 
-def append_curve(path: Path, state: dict, scores: dict, run_minutes: float, weights: str) -> dict:
+def append_curve(path: Path, state: dict, scores: dict, run_minutes: float, weights: str,
+                 at: tuple[float, int] | None = None) -> dict:
+    """One curve line; ``at`` (core-hours, samples) scores earlier weights than the state's (a rebased start)."""
     last = state["runs"][-1] if state["runs"] else {}
+    hours, samples = at if at is not None else (total_core_hours(state), total_samples(state))
     line = {"date": datetime.datetime.now().isoformat(timespec="minutes"), "machine": machine(),
             "cpu_flags": cpu_flags(), "threads": last.get("threads", torch.get_num_threads()),
             "precision": last.get("precision", ""), "run_minutes": f"{run_minutes:.1f}",
-            "core_hours": f"{total_core_hours(state):.3f}", "samples_seen": total_samples(state),
+            "core_hours": f"{hours:.3f}", "samples_seen": samples,
             **{k: (f"{v:.2f}" if isinstance(v, float) else v) for k, v in scores.items() if k in CURVE_FIELDS},
             "weights": weights, "commit": git_commit()}
     path.parent.mkdir(parents=True, exist_ok=True)
-    new = not path.exists()
     text = io.StringIO()
-    w = csv.DictWriter(text, fieldnames=CURVE_FIELDS, lineterminator="\n")
-    if new:
+    w = csv.DictWriter(text, fieldnames=CURVE_FIELDS, lineterminator="\n", restval="")
+    header = path.read_text().split("\n", 1)[0] if path.exists() else ""
+    if header != ",".join(CURVE_FIELDS):  # new, or written with fewer columns: rewritten whole, atomically
         w.writeheader()
-    w.writerow(line)
-    with open(path, "a") as f:  # appending one whole line: a crash leaves the earlier lines intact
-        f.write(text.getvalue())
+        w.writerows({k: v for k, v in r.items() if k in CURVE_FIELDS} for r in read_curve(path))
+        w.writerow(line)
+        atomic_write_bytes(path, text.getvalue().encode())
+    else:
+        w.writerow(line)
+        with open(path, "a") as f:  # appending one whole line: a crash leaves the earlier lines intact
+            f.write(text.getvalue())
     print(f"campaign: appended to {shown(path)}: " + ", ".join(f"{k} {line[k]}" for k in
           ("core_hours", "samples_seen", "tuning_median_recall", "tuning_worst_recall", "default_recall",
            "default_precision1")), flush=True)
@@ -407,6 +442,17 @@ def read_curve(path: Path) -> list[dict]:
         return []
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def curve_groups(rows: list[dict]) -> list[list[dict]]:
+    """Consecutive curve lines scored on the same tuning sets (``tuning_sets``): only those compare."""
+    groups: list[list[dict]] = []
+    for r in rows:
+        if groups and groups[-1][-1].get("tuning_sets", "") == r.get("tuning_sets", ""):
+            groups[-1].append(r)
+        else:
+            groups.append([r])
+    return groups
 
 
 def plot_curve(csv_path: Path, png_path: Path) -> bool:
@@ -426,18 +472,22 @@ def plot_curve(csv_path: Path, png_path: Path) -> bool:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, key, label in ((axes[0], "core_hours", "core-hours of training"),
                            (axes[1], "samples_seen", "training samples seen")):
-        x = [float(r[key]) for r in rows]
-        for col, name, style in (("tuning_median_recall", "tuning median recall", "o-"),
-                                 ("tuning_worst_recall", "tuning worst row", "s--"),
-                                 ("default_recall", "default split recall", "^:")):
-            y = [float(r[col]) if r.get(col) not in ("", None) else math.nan for r in rows]
-            ax.plot(x, y, style, label=name)
+        groups = curve_groups(rows)
+        for g, part in enumerate(groups):
+            latest = g == len(groups) - 1  # earlier groups were scored on other tuning sets: drawn faint
+            x = [float(r[key]) for r in part]
+            for c, (col, name, style) in enumerate((("tuning_median_recall", "tuning median recall", "o-"),
+                                                    ("tuning_worst_recall", "tuning worst row", "s--"),
+                                                    ("default_recall", "default split recall", "^:"))):
+                y = [float(r[col]) if r.get(col) not in ("", None) else math.nan for r in part]
+                ax.plot(x, y, style, color=f"C{c}", alpha=1.0 if latest else 0.3,
+                        label=name if latest else None)
         ax.set_xscale("log")
         ax.set_xlabel(label)
         ax.set_ylabel("recall (%)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(loc="lower right", fontsize=8)
-    fig.suptitle("training campaign: what more compute buys")
+    fig.suptitle("training campaign: what more compute buys (faint: scored on earlier tuning sets)")
     fig.tight_layout()
     png_path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
@@ -557,14 +607,26 @@ def main(argv: list[str] | None = None) -> int:
                 t_eval = time.time()
                 append_curve(curve, state, evaluate_state(args, state), 0.0, "ema")
                 state["last_eval_s"] = time.time() - t_eval
+        start_ckpt = Path(args.work) / "start_ema.pth"  # this run's starting weights, should they need rescoring
+        save_checkpoint(start_ckpt, checkpoint_payload(state))
+        start_at = (total_core_hours(state), total_samples(state))
         state = train_run(args, state, state_path, t_run)
         if args.evaluate:
             t_eval = time.time()
-            scores = evaluate_state(args, state)
-            append_curve(curve, state, scores, (time.time() - t_run) / 60, "ema")
+            sets, fp = tuning_sets(args, CampaignSettings.from_dict(state["settings"]))
+            earlier = read_curve(curve)
+            if earlier and earlier[-1].get("tuning_sets") != fp:
+                # the sets (or the default split) changed since the last line: its scores are not comparable, so
+                # the weights this run started from are scored again on these sets first
+                print(f"campaign: the tuning sets are not those of the last curve line ({fp}); scoring this run's "
+                      f"starting weights on them first", flush=True)
+                append_curve(curve, state, {**evaluate_checkpoint(args, start_ckpt, sets, "start"),
+                                            "tuning_sets": fp}, 0.0, "ema", at=start_at)
+            append_curve(curve, state, evaluate_state(args, state, sets=sets, fingerprint=fp),
+                         (time.time() - t_run) / 60, "ema")
             if args.eval_raw:
-                append_curve(curve, state, evaluate_state(args, state, "weights"), (time.time() - t_run) / 60,
-                             "raw")
+                append_curve(curve, state, evaluate_state(args, state, "weights", sets, fp),
+                             (time.time() - t_run) / 60, "raw")
             state["last_eval_s"] = time.time() - t_eval
             save_state(state_path, state, _model_of(state, "weights"), unpack(state["ema"]))
             plot_curve(curve, png)

@@ -132,3 +132,32 @@ def test_export_and_evaluation_score_the_average_on_tuning_seeds(tmp_path, init,
     import main as cli
 
     assert cli.main(["--train", "False", "--ckpt", str(out), "--data_dir", str(data)]) == 0
+
+
+def test_a_run_scored_on_other_tuning_sets_rescores_its_start(tmp_path, init, tiny_dataset) -> None:
+    data = tiny_dataset(2, 2)
+    argv = _args(tmp_path, "--init", str(init), "--minutes", "30", "--max_steps", "1", "--chunk", "6,0,2",
+                 "--tuning_num", "2", "--tuning_rows", "clutter=off")
+    argv[argv.index("--data_dir") + 1] = str(data)
+    assert cp.main(argv) == 0
+    lines = cp.read_curve(tmp_path / "curve.csv")
+    assert len(lines) == 2 and lines[0]["tuning_sets"] == lines[1]["tuning_sets"] != ""
+    # an older curve, written before the sets' fingerprint was recorded (or scored on sets since regenerated)
+    path = tmp_path / "curve.csv"
+    old = [{k: v for k, v in r.items() if k != "tuning_sets"} for r in lines]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[k for k in cp.CURVE_FIELDS if k != "tuning_sets"], lineterminator="\n")
+        w.writeheader()
+        w.writerows(old)
+    resume = [a for a in argv if a not in ("--init", str(init))]
+    for flag in ("--chunk", "--tuning_num", "--tuning_rows"):
+        i = resume.index(flag)
+        del resume[i:i + 2]
+    assert cp.main(resume) == 0
+    now = cp.read_curve(path)
+    assert path.read_text().splitlines()[0] == ",".join(cp.CURVE_FIELDS)  # the header gained the column
+    assert len(now) == 4 and [r["samples_seen"] for r in now] == ["0", "4", "4", "8"]
+    # the third line scores the weights the run started from (those of the second) on today's sets
+    assert now[2]["core_hours"] == now[1]["core_hours"] and now[2]["tuning_sets"] == now[3]["tuning_sets"]
+    assert now[2]["tuning_median_recall"] == now[1]["tuning_median_recall"]  # same weights, same sets here
+    assert [len(g) for g in cp.curve_groups(now)] == [2, 2]
