@@ -41,8 +41,8 @@ has_dataset() {
 
 # SHA-256 over the sample files in a fixed order (data/files/layout.py, fingerprint_manifest): equal fingerprints
 # mean byte-identical datasets
+fp=""
 print_fingerprint() {
-  local fp
   fp="$(PYTHONPATH="$root${PYTHONPATH:+:$PYTHONPATH}" python -m data.files.layout --fingerprint "$out")"
   echo "dataset fingerprint of $out (SHA-256 of its sample files): $fp"
 }
@@ -54,6 +54,8 @@ if [[ -z "$url" ]]; then
   cd "$root"
   python -m data.synthetic "${args[@]}" "${extra[@]+"${extra[@]}"}"
   print_fingerprint
+  # which machine's known default dataset this is (data/synthetic/fingerprints.py), or what a mismatch means
+  python -m data.synthetic.fingerprints "$out" "$fp"
   exit 0
 fi
 

@@ -31,7 +31,8 @@ from data.synthetic.common import _low_sat_colour, corner_records, labels_from_r
 from data.synthetic.render import Camera, render, shade_rgb
 from data.synthetic.sensor import SensorParams, apply_sensor
 
-GENERATOR_VERSION = "1.1"  # 1.1: triangular RGB noise (depth and labels as in 1.0)
+GENERATOR_VERSION = "1.2"  # 1.1: triangular RGB noise (depth and labels as in 1.0); 1.2: the same bytes on every
+# CPU (physics input on a 1 nm grid, projections without BLAS, a fixed-order lateral blur): all files change a little
 STATE_DIR = ".synthetic"  # run parameters, per-sample records and partial files, for --resume
 
 

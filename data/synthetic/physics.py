@@ -26,6 +26,18 @@ THICKNESS = 0.004  # lift of a layer over the one under it
 AIR = 0.02  # a vertex above this height is "in the air" for the landing order
 SETTLE_SPEED = 0.01  # m/s: settled when every vertex moves slower
 MAX_SETTLE = 2.5  # s
+# Grid (metres) for every position written into MuJoCo (initial vertices, the grip). The simulation amplifies a
+# 1-ulp change of its input (1e-18 m) to up to 7 mm of folded cloth, so numpy's CPU-dependent SIMD paths (sin, exp,
+# BLAS dot products) would otherwise change the towel from one CPU to the next; snapped, a one-ulp difference
+# changes the input only when the value lies within that ulp of a grid boundary (a chance of 2e-9 for a 1 cm
+# height, 6e-8 for a 30 cm coordinate), and 1 nm is far below anything the physics resolves. MuJoCo itself
+# is one code path on every x86 CPU with AVX (its library has AVX code, no FMA, no run-time dispatch).
+INPUT_GRID = 1e-9
+
+
+def snap(x: np.ndarray) -> np.ndarray:
+    """``x`` rounded to the nearest multiple of :data:`INPUT_GRID` (see there)."""
+    return np.rint(np.asarray(x, np.float64) / INPUT_GRID) * INPUT_GRID
 
 
 def _xml(nx: int, ny: int, spacing: float, timestep: float, z0: float) -> str:
@@ -65,7 +77,7 @@ class TowelSim:
         self.vbody = np.array(self.m.flex_vertbodyid[:nx * ny])
         self.rest = np.array(self.m.body_pos[self.vbody])  # slide joints measure from here
         if init is not None:
-            self.d.qpos[:] = (init.reshape(-1, 3) - self.rest).ravel()
+            self.d.qpos[:] = (snap(init).reshape(-1, 3) - self.rest).ravel()
         mujoco.mj_forward(self.m, self.d)
         self.time = 0.0
         self.last_air = np.zeros(nx * ny)
@@ -93,8 +105,11 @@ class TowelSim:
     def grasp(self, vertex: int) -> None:
         self.m.eq_obj2id[self.eq] = self.vbody[vertex]
         self.m.eq_data[self.eq, :6] = 0.0
-        self.d.mocap_pos[0] = self.pos()[vertex]
+        self.set_grip(self.pos()[vertex])
         self.d.eq_active[self.eq] = 1
+
+    def set_grip(self, xyz: np.ndarray) -> None:
+        self.d.mocap_pos[0] = snap(xyz)  # see INPUT_GRID
 
     def release(self) -> None:
         self.d.eq_active[self.eq] = 0
@@ -106,7 +121,7 @@ class TowelSim:
         for i in range(1, n + 1):
             s = i / n
             s = s * s * (3 - 2 * s)
-            self.d.mocap_pos[0] = start + s * (np.asarray(target) - start)
+            self.set_grip(start + s * (np.asarray(target) - start))
             self.step(1)
 
     def settle(self, max_time: float = MAX_SETTLE, min_time: float = 0.2) -> float:
@@ -242,7 +257,7 @@ def _fold(sim: TowelSim, rng: np.random.Generator) -> dict:
     for _ in range(2):
         sim.settle(0.3, 0.1)
         err = target_xy - sim.pos()[v, :2]
-        sim.d.mocap_pos[0, :2] += err
+        sim.set_grip(np.array([*(sim.d.mocap_pos[0, :2] + err), sim.d.mocap_pos[0, 2]]))
     return {"type": "fold", "fold": kind, "vertex": [int(r), int(c)], "target": np.round(target_xy, 5).tolist(),
             "lift": round(float(lift), 4)}
 

@@ -67,8 +67,10 @@ def wrinkles(uv: np.ndarray, rng: np.random.Generator, amp: float, n_sin: int, n
         ang = rng.uniform(0, math.pi)
         t = np.array([math.cos(ang), math.sin(ang)])
         rel = uv - c
-        along = rel @ t
-        across = rel @ np.array([-t[1], t[0]])
+        # products and sums as separate elementwise ops, not ``rel @ t``: BLAS picks its kernel (FMA or not,
+        # summation order) by CPU, which changed these heights in the last bit
+        along = rel[..., 0] * t[0] + rel[..., 1] * t[1]
+        across = rel[..., 1] * t[0] - rel[..., 0] * t[1]
         sig = rng.uniform(0.008, 0.025)
         length = rng.uniform(0.08, 0.3)
         z += rng.uniform(0.8, 2.0) * amp * np.exp(-(across / sig) ** 2 - (along / length) ** 2)
@@ -101,7 +103,8 @@ def fold(verts: np.ndarray, p0: np.ndarray, n: np.ndarray, under: bool = False,
     """
     ny, nx = verts.shape[:2]
     flat = verts.reshape(-1, 3).copy()
-    s = (flat[:, :2] - p0) @ n
+    d = flat[:, :2] - p0
+    s = d[:, 0] * n[0] + d[:, 1] * n[1]  # elementwise, not ``@``: see wrinkles
     flap = s > 0
     if flap.sum() < 3 or (~flap).sum() < 3:
         return verts
@@ -154,7 +157,8 @@ def _random_fold_line(verts: np.ndarray, rng: np.random.Generator, half: bool) -
         off = rng.normal(0, 0.006)
     else:
         ang = rng.uniform(0, 2 * math.pi)
-        extent = np.abs((pts - centre) @ np.array([math.cos(ang), math.sin(ang)])).max()
+        rel = pts - centre
+        extent = np.abs(rel[:, 0] * math.cos(ang) + rel[:, 1] * math.sin(ang)).max()  # not ``@``: see wrinkles
         off = rng.uniform(0.05, 0.6) * extent
     n = np.array([math.cos(ang), math.sin(ang)])
     return centre + off * n, n

@@ -51,7 +51,11 @@ class Camera:
 
     def to_camera(self, pts: np.ndarray) -> np.ndarray:
         """World points (..., 3) in camera coordinates."""
-        return (pts - self.centre) @ self.rot.T
+        # three products and two sums per coordinate as elementwise ops, not ``@``: BLAS chooses its kernel
+        # (FMA or not, summation order) by CPU, which moved rendered depths by up to 1e-14 m
+        d = pts - self.centre
+        r = self.rot
+        return np.stack([d[..., 0] * r[i, 0] + d[..., 1] * r[i, 1] + d[..., 2] * r[i, 2] for i in range(3)], -1)
 
     def project(self, pts: np.ndarray) -> np.ndarray:
         """World points (..., 3) to (row, col, z) in the full frame."""

@@ -14,6 +14,7 @@ parameters within the ranges in ``JITTER``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -64,13 +65,37 @@ def projector_shadow(depth: np.ndarray, fx: float, baseline: float) -> np.ndarra
     return up < prev_max - 0.5
 
 
+def gaussian_blur_fixed(img: np.ndarray, sigma: float) -> np.ndarray:
+    """``cv2.GaussianBlur(img, (0, 0), sigma)`` of a float32 image (its kernel size and reflect-101 border),
+    summed in float64 in a fixed order by elementwise numpy operations (float32 result).
+
+    OpenCV's float filter takes a SIMD path chosen at run time (AVX2 with FMA, SSE4.1, ...), and the paths
+    round differently: with its AVX2 path disabled, 2-3 pixels of 7 in 8 default frames changed by one 1/8-px
+    disparity step. A separate multiply and add per tap are exact IEEE operations, the same on every CPU.
+    The result differs from OpenCV's by a few float32 ulps.
+    """
+    r = (int(round(sigma * 8 + 1)) | 1) // 2  # OpenCV's size for float images: 4 sigma each side, odd
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    k = np.array([math.exp(-0.5 * v * v / (sigma * sigma)) for v in x])  # libm, not numpy's SIMD exp
+    k /= k.sum()
+    h, w = img.shape
+    pad = np.pad(img.astype(np.float64), r, mode="reflect")  # numpy's reflect is OpenCV's BORDER_REFLECT_101
+    rows = np.zeros((h + 2 * r, w))
+    for j in range(2 * r + 1):
+        rows += k[j] * pad[:, j:j + w]
+    out = np.zeros((h, w))
+    for j in range(2 * r + 1):
+        out += k[j] * rows[j:j + h]
+    return out.astype(np.float32)
+
+
 def apply_sensor(depth: np.ndarray, fx: float, rng: np.random.Generator,
                  p: SensorParams = SensorParams()) -> np.ndarray:
     """Noisy measured depth (metres, float32, 0 = no reading) from an ideal depth frame."""
     valid = np.isfinite(depth) & (depth > 0)
     d = np.where(valid, depth, 0.0).astype(np.float32)
     if p.lateral_sigma > 0:
-        d = cv2.GaussianBlur(d, (0, 0), p.lateral_sigma)
+        d = gaussian_blur_fixed(d, p.lateral_sigma)
     noisy = d + rng.standard_normal(d.shape, dtype=np.float32) * axial_sigma(d, p)
     # the device measures disparity in 1/8 px steps; depth inherits the step
     scale = fx * p.baseline

@@ -99,7 +99,9 @@ def test_get_dataset_prints_the_fingerprint(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     fp = json.loads((out / "meta.json").read_text())["fingerprint"]
-    assert p.stdout.splitlines()[-1] == f"dataset fingerprint of {out} (SHA-256 of its sample files): {fp}"
+    # then the line saying which known fingerprint it is (tests/data/synthetic/test_fingerprints.py)
+    assert p.stdout.splitlines()[-2] == f"dataset fingerprint of {out} (SHA-256 of its sample files): {fp}"
+    assert p.stdout.splitlines()[-1].startswith("known fingerprints: ")
     assert fp == dataset_fingerprint(out)
 
 
