@@ -32,7 +32,7 @@ head = (DOCS / "readme_head.md").read_text()
 flags = subprocess.run([sys.executable, "-m", "utils.config"], cwd=ROOT, capture_output=True, text=True,
                        check=True).stdout
 head = head.replace("FLAGS_TABLE", flags.strip())
-for key in ("QUICKSTART_AVX2", "QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE"):
+for key in ("QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE"):
     p = DOCS / f"{key}.txt"
     if p.exists():
         head = head.replace(key, p.read_text().rstrip("\n"))
@@ -48,7 +48,7 @@ parts.append("## Documentation\n\n" + "\n".join(f"- [{line.split(':')[0]}](docs/
                                                  for name, line in PAGES) + "\n")
 parts.append((DOCS / "readme_tail.md").read_text())
 # every placeholder the docs use, filled above (an unfilled one stops the build)
-PLACEHOLDERS = ("FLAGS_TABLE", "QUICKSTART_AVX2", "QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE")
+PLACEHOLDERS = ("FLAGS_TABLE", "QUICKSTART_OUTPUT", "TRAIN_LOG_EXAMPLE")
 left = [k for k in PLACEHOLDERS if re.search(rf"\b{k}\b", "\n".join(parts))]
 if left:
     sys.exit(f"README.md not written: placeholders left unfilled: {', '.join(left)}")

@@ -523,6 +523,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--eval_raw", action="store_true", help="also score the raw (not averaged) weights")
     ap.add_argument("--export", default="", metavar="PATH", help="write the state's averaged weights as a checkpoint")
     ap.add_argument("--plot", action="store_true", help="only redraw curve.png from curve.csv")
+    ap.add_argument("--score", action="store_true",
+                    help="only score the state's averaged weights and append a curve line (a run that was stopped)")
     ap.add_argument("--lr", type=float, default=d.lr, help="a new campaign's RMSprop learning rate")
     ap.add_argument("--ema_decay", type=float, default=d.ema_decay, help="a new campaign's weight-average decay")
     ap.add_argument("--batch_size", type=int, default=d.batch_size, help="a new campaign's batch size")
@@ -582,6 +584,12 @@ def main(argv: list[str] | None = None) -> int:
             save_checkpoint(args.export, checkpoint_payload(state))
             print(f"wrote {args.export}: the averaged weights after {total_samples(state):,} samples, "
                   f"{total_core_hours(state):.2f} core-hours")
+            return 0
+        if args.score:  # a run cut short (SIGTERM, a session's end) is scored afterwards
+            state = load_state(state_path)
+            sets, fp = tuning_sets(args, CampaignSettings.from_dict(state["settings"]))
+            append_curve(curve, state, evaluate_state(args, state, sets=sets, fingerprint=fp), 0.0, "ema")
+            plot_curve(curve, png)
             return 0
         if args.minutes <= 0:
             raise CampaignError("--minutes M: how long this run may take (its closing evaluation included)")

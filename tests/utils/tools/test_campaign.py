@@ -132,6 +132,14 @@ def test_export_and_evaluation_score_the_average_on_tuning_seeds(tmp_path, init,
     import main as cli
 
     assert cli.main(["--train", "False", "--ckpt", str(out), "--data_dir", str(data)]) == 0
+    # --score scores the state as it is (a run stopped before its closing evaluation): the same figures again
+    score = _args(tmp_path, "--score")
+    score[score.index("--data_dir") + 1] = str(data)
+    assert cp.main(score) == 0
+    again = cp.read_curve(tmp_path / "curve.csv")[-1]
+    assert len(cp.read_curve(tmp_path / "curve.csv")) == 4 and again["samples_seen"] == "8"
+    assert [again[k] for k in ("tuning_median_recall", "default_recall", "tuning_sets")] == [
+        rows[1][k] for k in ("tuning_median_recall", "default_recall", "tuning_sets")]
 
 
 def test_a_run_scored_on_other_tuning_sets_rescores_its_start(tmp_path, init, tiny_dataset) -> None:
