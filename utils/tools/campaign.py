@@ -475,6 +475,7 @@ def plot_curve(csv_path: Path, png_path: Path) -> bool:
         groups = curve_groups(rows)
         for g, part in enumerate(groups):
             latest = g == len(groups) - 1  # earlier groups were scored on other tuning sets: drawn faint
+            part = sorted(part, key=lambda r: float(r["core_hours"]))  # an earlier checkpoint may be rescored later
             x = [float(r[key]) for r in part]
             for c, (col, name, style) in enumerate((("tuning_median_recall", "tuning median recall", "o-"),
                                                     ("tuning_worst_recall", "tuning worst row", "s--"),
@@ -525,6 +526,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--plot", action="store_true", help="only redraw curve.png from curve.csv")
     ap.add_argument("--score", action="store_true",
                     help="only score the state's averaged weights and append a curve line (a run that was stopped)")
+    ap.add_argument("--score_checkpoint", default="", metavar="PATH",
+                    help="with --score: score this earlier checkpoint of the campaign instead (e.g. its --init once "
+                         "the tuning sets were regenerated), at --at")
+    ap.add_argument("--at", default="", metavar="CORE_HOURS,SAMPLES",
+                    help="with --score_checkpoint: the compute and samples that checkpoint had had")
     ap.add_argument("--lr", type=float, default=d.lr, help="a new campaign's RMSprop learning rate")
     ap.add_argument("--ema_decay", type=float, default=d.ema_decay, help="a new campaign's weight-average decay")
     ap.add_argument("--batch_size", type=int, default=d.batch_size, help="a new campaign's batch size")
@@ -588,7 +594,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.score:  # a run cut short (SIGTERM, a session's end) is scored afterwards
             state = load_state(state_path)
             sets, fp = tuning_sets(args, CampaignSettings.from_dict(state["settings"]))
-            append_curve(curve, state, evaluate_state(args, state, sets=sets, fingerprint=fp), 0.0, "ema")
+            if args.score_checkpoint:  # earlier weights of the campaign, scored again on today's sets
+                at = _parse_at(args.at)
+                read_checkpoint(args.score_checkpoint)  # a clear error for a missing or foreign file
+                scores = evaluate_checkpoint(args, Path(args.score_checkpoint), sets, "earlier")
+                append_curve(curve, state, {**scores, "tuning_sets": fp}, 0.0, "ema", at=at)
+            else:
+                append_curve(curve, state, evaluate_state(args, state, sets=sets, fingerprint=fp), 0.0, "ema")
             plot_curve(curve, png)
             return 0
         if args.minutes <= 0:
@@ -644,6 +656,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     return 0
+
+
+def _parse_at(text: str) -> tuple[float, int]:
+    try:
+        hours, samples = text.split(",")
+        return float(hours), int(samples)
+    except ValueError:
+        raise CampaignError(f"--at {text!r}: expected CORE_HOURS,SAMPLES (e.g. 3.5,150984)") from None
 
 
 def _model_of(state: dict, key: str = "weights") -> torch.nn.Module:

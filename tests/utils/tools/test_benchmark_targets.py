@@ -101,3 +101,22 @@ def test_fused_forward_fn_is_ours_only() -> None:
     assert f is not None and f()[0].shape == (1, 1, 64, 64)
     assert bm.forward_fn(torch.nn.Conv2d(3, 1, 1), 64, "fused", torch.device("cpu")) is None
     assert np.isfinite(f()[0].numpy()).all()
+
+
+def test_throughput_rows_compare_both_settings_on_the_same_samples() -> None:
+    import argparse
+    import tempfile
+    from pathlib import Path
+
+    from utils.tools import benchmark as bm
+
+    rows: list = []
+    with tempfile.TemporaryDirectory() as td:
+        bm.bench_throughput(argparse.Namespace(throughput_samples=4, throughput_rounds=1), rows, Path(td))
+    by = {r.case: r for r in rows}
+    assert set(by) == {"throughput old", "throughput new", "throughput new/old"}
+    old, new = by["throughput old"], by["throughput new"]
+    assert old.unit == new.unit == "samples/s" and old.value > 0 and new.value > 0
+    assert by["throughput new/old"].value == new.value / old.value
+    # a step's milliseconds and the samples per second describe the same timing (4 samples, batch 4: one step)
+    assert abs(old.median_ms / 1e3 - 4 / old.value) < 1e-6

@@ -140,6 +140,13 @@ def test_export_and_evaluation_score_the_average_on_tuning_seeds(tmp_path, init,
     assert len(cp.read_curve(tmp_path / "curve.csv")) == 4 and again["samples_seen"] == "8"
     assert [again[k] for k in ("tuning_median_recall", "default_recall", "tuning_sets")] == [
         rows[1][k] for k in ("tuning_median_recall", "default_recall", "tuning_sets")]
+    # an earlier checkpoint (here the start, in fp32; the state began from its float16 copy) scored again at the
+    # compute it had had
+    assert cp.main([*score, "--score_checkpoint", str(init), "--at", "0.25,7"]) == 0
+    first = cp.read_curve(tmp_path / "curve.csv")[-1]
+    assert (first["core_hours"], first["samples_seen"], first["tuning_sets"]) == ("0.250", "7", rows[0]["tuning_sets"])
+    assert first["tuning_median_recall"] not in ("", "nan")
+    assert cp.main([*score, "--score_checkpoint", str(init), "--at", "3.5"]) == 2
 
 
 def test_a_run_scored_on_other_tuning_sets_rescores_its_start(tmp_path, init, tiny_dataset) -> None:
