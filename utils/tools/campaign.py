@@ -465,6 +465,7 @@ def plot_curve(csv_path: Path, png_path: Path) -> bool:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
     except ImportError:
         print("matplotlib is not installed (pip install -r requirements-dev.txt); curve.png not drawn",
               file=sys.stderr)
@@ -484,10 +485,14 @@ def plot_curve(csv_path: Path, png_path: Path) -> bool:
                 ax.plot(x, y, style, color=f"C{c}", alpha=1.0 if latest else 0.3,
                         label=name if latest else None)
         ax.set_xscale("log")
+        # a span of less than a decade has no major log ticks and overlapping minor labels: label the points
+        xs = sorted({float(r[key]) for r in rows})
+        ax.set_xticks(xs, [f"{v:,.4g}" for v in xs], rotation=45, fontsize=7)
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(label)
         ax.set_ylabel("recall (%)")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend(loc="lower right", fontsize=8)
+    axes[0].legend(loc="center right", fontsize=8)
     fig.suptitle("training campaign: what more compute buys (faint: scored on earlier tuning sets)")
     fig.tight_layout()
     png_path.parent.mkdir(parents=True, exist_ok=True)
