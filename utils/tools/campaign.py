@@ -250,14 +250,14 @@ def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
     # the state describes a batch boundary only once the optimizer has stepped: counters move after the step
     try:
         while time.time() - t0 < budget:
-            if not chunk_ready(Path(args.work), settings, pos.chunk):
-                # generating a chunk that no step of this run would use is wasted: stop before it
-                if time.time() - t0 + float(state.get("last_gen_s", 0.0)) + 60 > budget:
-                    break
-                t_gen = time.time()
-                ensure_chunk(Path(args.work), settings, pos.chunk, workers=cores())
-                state["last_gen_s"] = time.time() - t_gen
+            ready = chunk_ready(Path(args.work), settings, pos.chunk)
+            # generating a chunk that no step of this run would use is wasted: stop before it
+            if not ready and time.time() - t0 + float(state.get("last_gen_s", 0.0)) + 60 > budget:
+                break
+            t_gen = time.time()
             folders = ensure_chunk(Path(args.work), settings, pos.chunk, workers=cores())
+            if not ready:  # the estimate the check above uses next time
+                state["last_gen_s"] = time.time() - t_gen
             drop_chunks_before(Path(args.work), pos.chunk)
             ds, parts = chunk_dataset(folders, state, settings)
             if len(ds) != settings.chunk_size:

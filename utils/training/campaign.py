@@ -15,7 +15,6 @@ would have.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -123,11 +122,6 @@ def ema_update(ema: dict[str, torch.Tensor], model: torch.nn.Module, decay: floa
             ema[name].copy_(value)
 
 
-def ema_of(model: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().float().clone() if v.is_floating_point() else v.detach().clone()
-            for k, v in model.state_dict().items()}
-
-
 def pack(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """float16 for floating tensors: half the bytes of a commit. The weights' scale (|w| < 65504) fits, and a run
     rounds them once when it saves, a relative change of at most 2^-11."""
@@ -159,24 +153,3 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, 
     loss.backward()
     opt.step()
     return loss.item()
-
-
-def core_hours(cpu_seconds: float) -> float:
-    return cpu_seconds / 3600.0
-
-
-def log_spaced(values: list[float]) -> bool:
-    """Whether positive values are strictly increasing (what a log axis of a learning curve needs)."""
-    return all(v > 0 for v in values) and all(b > a for a, b in zip(values, values[1:]))
-
-
-def last_doubling_gain(core_hours_: list[float], score: list[float]) -> float | None:
-    """The change of ``score`` between the last point and the latest point with at most half its compute (the
-    last doubling of compute); None while no point is that far back."""
-    if not core_hours_:
-        return None
-    last_c, last_s = core_hours_[-1], score[-1]
-    earlier = [(c, s) for c, s in zip(core_hours_[:-1], score[:-1]) if c <= last_c / 2 and not math.isnan(s)]
-    if not earlier:
-        return None
-    return last_s - earlier[-1][1]

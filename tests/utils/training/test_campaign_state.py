@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -14,7 +12,6 @@ from utils.training.campaign import (
     CampaignSettings,
     Position,
     ema_update,
-    last_doubling_gain,
     next_batch,
     pack,
     unpack,
@@ -87,14 +84,6 @@ def test_the_shipped_model_state_fits_a_commit() -> None:
                              "joints": 1})
     n_bytes = 2 * sum(v.numel() * v.element_size() for v in pack(model.state_dict()).values())  # weights and EMA
     assert n_bytes < 10e6, n_bytes
-
-
-def test_last_doubling_gain_compares_with_the_point_at_half_the_compute() -> None:
-    assert last_doubling_gain([3.5], [60.0]) is None
-    assert last_doubling_gain([3.5, 5.0], [60.0, 61.0]) is None  # 5 < 2 * 3.5
-    assert last_doubling_gain([3.5, 5.0, 7.0, 9.0], [60.0, 61.0, 62.5, 63.0]) == pytest.approx(3.0)  # 9 vs 3.5
-    assert last_doubling_gain([2.0, 3.5, 7.0], [50.0, 60.0, 61.0]) == pytest.approx(1.0)  # the latest <= 3.5
-    assert last_doubling_gain([2.0, 4.0], [math.nan, 61.0]) is None
 
 
 def test_settings_refuse_unknown_keys() -> None:
