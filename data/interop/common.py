@@ -369,6 +369,7 @@ class Stats:
     shapes: set = field(default_factory=set)
     scales: set = field(default_factory=set)
     held_out: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # labelling-tool images without any label
     seconds: float = 0.0
 
     def add(self, split: str, prep: ResizedSample) -> None:

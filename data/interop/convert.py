@@ -1,7 +1,8 @@
-"""Convert corner datasets: the ViCoS Towel Dataset layout, COCO keypoints and the report's layout.
+"""Convert corner datasets: the ViCoS Towel Dataset layout, COCO keypoints, labelling-tool exports, the report's layout.
 
-``python -m data.interop.convert SRC --from vicos|coco|report --to report|coco --out DIR [--size auto|none|HxW]
-[--split 0.8 | --split_by FIELD] [--force]``
+``python -m data.interop.convert SRC --from vicos|coco|cvat|labelstudio|report --to report|coco --out DIR
+[--size auto|none|HxW] [--split 0.8 | --split_by FIELD] [--force]``; for ``cvat`` and ``labelstudio`` also
+``[--images DIR] [--labels A,B,C,D] [--pixel_origin corner|center]`` (see docs/labelling.md).
 
 Every source is read into :class:`Sample` records (corners and grasp-direction points in
 the source image's pixels, loaders for its depth and RGB), resized, split, and written.
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from data.files.crop import CANVAS
@@ -29,9 +31,38 @@ from data.interop.common import (
     write_report,
 )
 
+TOOLS = ("cvat", "labelstudio")
+
+
+@dataclass
+class ToolOptions:
+    """How a labelling tool's export is read."""
+
+    images: Path | None = None  # folder of the labelled frames (default: beside the export)
+    labels: str | None = None  # --labels
+    pixel_origin: str = "corner"
+
 
 # --- command line ----------------------------------------------------------------------------------
-def read_source(kind: str, src: Path, category: str | None = None) -> list[Sample]:
+def read_source(kind: str, src: Path, category: str | None = None, tool: ToolOptions | None = None
+                ) -> tuple[list[Sample], list[str]]:
+    """The samples of ``src`` and the names of labelled-tool images skipped for having no label."""
+    if kind in TOOLS:
+        from data.interop.labeltools import LabelMap, shift_of
+
+        tool = tool or ToolOptions()
+        labels, shift = LabelMap.parse(tool.labels), shift_of(tool.pixel_origin)
+        if kind == "cvat":
+            from data.interop.cvat import read_cvat
+
+            return read_cvat(src, labels, shift, tool.images, category)
+        from data.interop.labelstudio import read_labelstudio
+
+        return read_labelstudio(src, labels, shift, tool.images, category)
+    return _read_dataset(kind, src, category), []
+
+
+def _read_dataset(kind: str, src: Path, category: str | None) -> list[Sample]:
     if kind == "vicos":
         from data.interop.vicos import read_vicos
 
@@ -45,16 +76,23 @@ def read_source(kind: str, src: Path, category: str | None = None) -> list[Sampl
 
 def convert(src: Path, src_kind: str, dst_kind: str, out: Path, size: str = "auto", split: float | None = None,
             split_by: str | None = None, val_groups: Sequence[str] | None = None, seed: int = 0,
-            force: bool = False, category: str | None = None, progress: bool = True) -> Stats:
-    """Read ``src`` (``vicos``, ``coco`` or ``report``) and write ``out`` (``report`` or ``coco``)."""
+            force: bool = False, category: str | None = None, progress: bool = True,
+            tool: ToolOptions | None = None) -> Stats:
+    """Read ``src`` (``vicos``, ``coco``, ``cvat``, ``labelstudio`` or ``report``) and write ``out`` (``report``
+    or ``coco``)."""
     size_v = parse_size(size)
     if not src.exists():
         raise DatasetError(f"{src}: not found")
     if out.resolve() == (src if src.is_dir() else src.parent).resolve():
         raise UserError(f"--out {out} is the source folder; write the conversion somewhere else")
-    samples = read_source(src_kind, src, category)
+    samples, skipped = read_source(src_kind, src, category, tool)
     if not samples:
-        raise DatasetError(f"{src}: no samples found")
+        raise DatasetError(f"{src}: no samples found" + (f" ({len(skipped)} images without a label)" if skipped
+                                                        else ""))
+    if src_kind in TOOLS:
+        from data.interop.labeltools import check_loadable
+
+        check_loadable(samples, progress)
     splits, held = assign_splits(samples, split, split_by, val_groups, seed)
     out.mkdir(parents=True, exist_ok=True)
     if dst_kind == "coco":
@@ -64,6 +102,7 @@ def convert(src: Path, src_kind: str, dst_kind: str, out: Path, size: str = "aut
     else:
         stats = write_report(samples, out, size_v, splits, force, progress)
     stats.held_out = held
+    stats.skipped = skipped
     return stats
 
 
@@ -75,6 +114,10 @@ def summary_lines(stats: Stats, out: Path, split_by: str | None) -> list[str]:
              f"in {stats.seconds:.1f} s ({rate:.1f} samples/s)",
              f"corners: {stats.corners} with a position ({stats.outside} outside the frame, written invisible "
              f"and kept in the sidecar), {stats.directions} with a grasp direction"]
+    if stats.skipped:
+        shown = ", ".join(stats.skipped[:3]) + (", ..." if len(stats.skipped) > 3 else "")
+        lines.append(f"skipped {len(stats.skipped)} images without any corner label ({shown}): label them, or leave "
+                     f"them out on purpose")
     if split_by:
         lines.append(f"held out for validation by {split_by}: {', '.join(stats.held_out) or 'none'}")
     if stats.no_depth:
@@ -94,11 +137,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m data.interop.convert", description=__doc__.split("\n")[0])
     ap.add_argument("src", type=Path, help="ViCoS root (with annotations.json), COCO .json file or folder "
                                            "with train.json/val.json, or a dataset in the report's layout")
-    ap.add_argument("--from", dest="src_kind", required=True, choices=("vicos", "coco", "report"))
+    ap.add_argument("--from", dest="src_kind", required=True, choices=("vicos", "coco", *TOOLS, "report"),
+                    help="cvat: 'CVAT for images 1.1' XML or 'COCO Keypoints 1.0'; labelstudio: its JSON or COCO "
+                         "export")
     ap.add_argument("--to", dest="dst_kind", required=True, choices=("report", "coco"))
     ap.add_argument("--out", type=Path, required=True, help="output folder")
-    ap.add_argument("--size", default="auto", help="output HxW, 'none' (keep) or 'auto' (default: shrink so the "
-                                                   f"longer side is at most the {CANVAS} canvas, aspect kept)")
+    ap.add_argument("--size", default=None,
+                    help=f"output HxW, 'none' (keep) or 'auto' (shrink so the longer side is at most the {CANVAS} "
+                         "canvas, aspect kept); default auto, and none for cvat/labelstudio (a camera's own frames, "
+                         "cropped by training)")
     ap.add_argument("--split", type=float, default=None,
                     help="share for training (default 0.8; sources with their own train/val keep it unless given)")
     ap.add_argument("--split_by", default=None,
@@ -107,6 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val_groups", default=None, help="with --split_by: comma-separated groups for validation")
     ap.add_argument("--seed", type=int, default=0, help="seed of the split")
     ap.add_argument("--category", default=None, help="coco: the keypoint category to read (when several)")
+    ap.add_argument("--images", type=Path, default=None,
+                    help="cvat/labelstudio: folder of the labelled frames, a depth TIFF beside each "
+                         "(default: beside the export)")
+    ap.add_argument("--labels", default=None,
+                    help="cvat/labelstudio: the tool's four corner labels in the order red,green,yellow,blue "
+                         "(e.g. tl,tr,br,bl) or LABEL=COLOUR pairs (default: the colour names or corner1..corner4)")
+    ap.add_argument("--pixel_origin", default="corner", choices=("corner", "center"),
+                    help="cvat/labelstudio: where the tool puts (0, 0): the top-left pixel's corner (both tools) "
+                         "or its centre")
     ap.add_argument("--force", action="store_true", help="overwrite existing output files")
     ap.add_argument("--no_progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -114,8 +170,12 @@ def main(argv: list[str] | None = None) -> int:
         groups = [g.strip() for g in args.val_groups.split(",") if g.strip()] if args.val_groups else None
         if groups and not args.split_by:
             raise UserError("--val_groups needs --split_by")
-        stats = convert(args.src, args.src_kind, args.dst_kind, args.out, args.size, args.split, args.split_by,
-                        groups, args.seed, args.force, args.category, progress=not args.no_progress)
+        if args.src_kind not in TOOLS and (args.images or args.labels):
+            raise UserError("--images and --labels are for --from cvat or labelstudio")
+        size = args.size or ("none" if args.src_kind in TOOLS else "auto")
+        stats = convert(args.src, args.src_kind, args.dst_kind, args.out, size, args.split, args.split_by,
+                        groups, args.seed, args.force, args.category, progress=not args.no_progress,
+                        tool=ToolOptions(args.images, args.labels, args.pixel_origin))
     except (DatasetError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
