@@ -6,6 +6,8 @@ One place, so that no training set can share a seed with a benchmark set:
   use seeds ``0 <= seed < TRAIN_SEED_LIMIT`` (100000);
 - the training campaign (:mod:`utils.tools.campaign`) draws chunk ``k`` of its training data from seeds
   ``CAMPAIGN_SEED_BASE + 3k .. + 3k + 2`` (50000 and up), one per set of the chunk;
+- few-shot adaptation (:mod:`utils.tools.adapt`) fine-tunes on the K frames of domain row ``k`` (900 and up)
+  drawn from ``ADAPT_SEED_BASE + k`` (70900 and up) and scores that domain with its benchmark seed;
 - tuning sets (choices made on held-out data that is not the benchmark: the campaign's curve, the study of
   configurations) generate benchmark row ``k``'s definition with seed ``TUNING_SEED_BASE + k`` (80000 + k),
   inside the training range but used by no training set;
@@ -23,6 +25,7 @@ TRAIN_SEED_LIMIT = 100_000
 CAMPAIGN_SEED_BASE = 50_000
 CAMPAIGN_CHUNK_SEEDS = 3  # seeds per chunk: its wide procedural, wide physics and report procedural sets
 TUNING_SEED_BASE = 80_000
+ADAPT_SEED_BASE = 70_000
 BENCHMARK_SEED_BASE = 900_000
 BENCHMARK_ROWS = 100_000  # row numbers 0..99999, so benchmark seeds are 900000..999999
 
@@ -55,3 +58,10 @@ def tuning_seed(row_number: int) -> int:
     if not 0 <= row_number < TRAIN_SEED_LIMIT - TUNING_SEED_BASE:
         raise ValueError(f"tuning row number {row_number} outside 0..{TRAIN_SEED_LIMIT - TUNING_SEED_BASE - 1}")
     return TUNING_SEED_BASE + row_number
+
+
+def adapt_seed(row_number: int) -> int:
+    """The seed of the frames a few-shot adaptation fine-tunes on, for domain row ``row_number`` (900..999)."""
+    if not 900 <= row_number < 1000:
+        raise ValueError(f"adaptation domain row number {row_number} outside 900..999")
+    return ADAPT_SEED_BASE + row_number
