@@ -29,11 +29,12 @@ from data.files.labels import COLORS, write_corners_csv
 from data.synthetic.cloth import Cloth, place
 from data.synthetic.common import _low_sat_colour, corner_records, labels_from_render, round_floats
 from data.synthetic.render import Camera, render, shade_rgb
-from data.synthetic.sensor import SensorParams, apply_sensor
+from data.synthetic.sensor import SensorParams, apply_sensor, still_scene
 
 GENERATOR_VERSION = "1.2"  # 1.1: triangular RGB noise (depth and labels as in 1.0); 1.2: the same bytes on every
 # CPU (physics input on a 1 nm grid, projections without BLAS, a fixed-order lateral blur): all files change a little
 STATE_DIR = ".synthetic"  # run parameters, per-sample records and partial files, for --resume
+FRAMES_DIR = "frames"  # with --frames N: the still scenes' frames 1..N-1 (imageK_01.tif ..), beside the splits
 
 
 @dataclass
@@ -70,9 +71,15 @@ class GenParams:
     # drawn per sample from data.synthetic.wide.WideParams, with the overrides in ``wide``
     profile: str = "report"
     wide: dict = field(default_factory=dict)
+    # frames of each still scene: the sample's depth, then FRAMES_DIR/imageN_01.tif.. with the part of the
+    # sensor's error that changes from frame to frame drawn anew (sensor.still_scene); the sample is the same
+    frames: int = 1
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["frames"] == 1:  # the records of every single-frame dataset made before the field existed still match
+            del d["frames"]
+        return d
 
 
 def _split(params: GenParams) -> tuple[list[int], list[int]]:
@@ -137,7 +144,8 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
     cloth.tape_back = tuple(bool(b) for b in rng.uniform(size=4) < params.tape_back_prob)
 
     rend = render(cloth, cam)
-    depth = apply_sensor(rend.depth, params.fx, rng, SensorParams())
+    depth, still = still_scene(lambda r, fr: apply_sensor(rend.depth, params.fx, r, SensorParams(), fr), rng,
+                               params.frames, (params.seed, index, attempt))
     towel_rgb = _low_sat_colour(rng, (0, 360), (0.0, 0.22), (0.55, 0.95))
     table_rgb = _low_sat_colour(rng, (15, 45), (0.05, 0.3), (0.3, 0.7))
     light = np.array([rng.normal(0, 0.35), rng.normal(0, 0.35), 1.0])
@@ -157,7 +165,8 @@ def _attempt(params: GenParams, index: int, attempt: int, rng: np.random.Generat
                     "light": np.round(light, 6).tolist(), "ambient": round(ambient, 6)},
         "corners": corner_records(cloth, cam, rend, labels, counts),
     }
-    return {"depth": depth, "rgb": rgb, "labels": labels, "render": rend, "cloth": cloth, "camera": cam}, meta
+    return {"depth": depth, "frames": still, "rgb": rgb, "labels": labels, "render": rend, "cloth": cloth,
+            "camera": cam}, meta
 
 
 # --- writing ------------------------------------------------------------------
@@ -171,6 +180,11 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
     write_depth_tif(part / f"{name}.tif", arrays["depth"], params.depth_format, durable=False)
     write_rgb_png(part / f"{name}.png", arrays["rgb"], compress_level=1, fast=True, durable=False)
     write_corners_csv(part / f"{name}.csv", arrays["labels"], durable=False)
+    if arrays.get("frames"):  # the still scene's later frames, in before the CSV that completes the sample
+        (out / FRAMES_DIR).mkdir(exist_ok=True)
+        for k, d in enumerate(arrays["frames"], start=1):
+            write_depth_tif(part / f"{name}_{k:02d}.tif", d, params.depth_format, durable=False)
+            os.replace(part / f"{name}_{k:02d}.tif", out / FRAMES_DIR / f"{name}_{k:02d}.tif")
     dest = out / f"{split}_dataset"
     for ext in (".tif", ".png", ".csv"):
         os.replace(part / f"{name}{ext}", dest / f"{name}{ext}")
@@ -204,7 +218,7 @@ def _existing(out: Path) -> list[Path]:
         p = out / sub
         if p.is_dir() and any(p.iterdir()):
             found.append(p)
-    for f in ("meta.json", STATE_DIR):
+    for f in ("meta.json", STATE_DIR, FRAMES_DIR):
         if (out / f).exists():
             found.append(out / f)
     return found
@@ -324,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val_fraction", type=float, default=0.22)
     ap.add_argument("--depth_format", choices=("uint16", "float"), default="uint16",
                     help="uint16 millimetres with 0 = none, or float32 metres with NaN = none")
+    ap.add_argument("--frames", type=int, default=1,
+                    help="frames of each still scene: N - 1 more depth frames per sample in OUT/frames/, the "
+                         "sensor's frame-to-frame noise drawn anew (for averaging; the samples stay the same)")
     ap.add_argument("--min_tape_px", type=int, default=6, help="tape pixels seen in the crop to call a corner visible")
     ap.add_argument("--cam_height", type=float, default=GenParams.cam_height)
     ap.add_argument("--physics_timestep", type=float, default=GenParams.physics_timestep,
@@ -334,8 +351,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="complete an interrupted run with the same flags")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
-    if a.num < 1 or not (0 <= a.val_fraction < 1) or a.workers < 1:
-        ap.error("--num and --workers must be >= 1 and --val_fraction in [0, 1)")
+    if a.num < 1 or not (0 <= a.val_fraction < 1) or a.workers < 1 or a.frames < 1:
+        ap.error("--num, --workers and --frames must be >= 1 and --val_fraction in [0, 1)")
     if a.engine == "physics":
         try:
             import mujoco  # noqa: F401
@@ -361,7 +378,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--wide: {e}")
     params = GenParams(num=a.num, seed=a.seed, engine=a.engine, val_fraction=a.val_fraction,
                        depth_format=a.depth_format, min_tape_px=a.min_tape_px, fx=a.fx, fy=a.fy,
-                       cam_height=a.cam_height, physics_timestep=a.physics_timestep, profile=a.profile, wide=wide)
+                       cam_height=a.cam_height, physics_timestep=a.physics_timestep, profile=a.profile, wide=wide,
+                       frames=a.frames)
     def stop(*_: object) -> None:
         raise KeyboardInterrupt
 

@@ -14,6 +14,7 @@ parameters within the ranges in ``JITTER``.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass
 
@@ -90,8 +91,11 @@ def gaussian_blur_fixed(img: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def apply_sensor(depth: np.ndarray, fx: float, rng: np.random.Generator,
-                 p: SensorParams = SensorParams()) -> np.ndarray:
-    """Noisy measured depth (metres, float32, 0 = no reading) from an ideal depth frame."""
+                 p: SensorParams = SensorParams(), frame_rng: FrameDraws | None = None) -> np.ndarray:
+    """Noisy measured depth (metres, float32, 0 = no reading) from an ideal depth frame.
+
+    ``frame_rng``: another frame of the same still scene (see :func:`still_scene`): only the dropouts at depth
+    steps are drawn anew; the axial error and the holes follow the fixed projected pattern and repeat."""
     valid = np.isfinite(depth) & (depth > 0)
     d = np.where(valid, depth, 0.0).astype(np.float32)
     if p.lateral_sigma > 0:
@@ -115,7 +119,10 @@ def apply_sensor(depth: np.ndarray, fx: float, rng: np.random.Generator,
         else:
             jump[:, 1:] |= diff
             jump[:, :-1] |= diff
-    drop = jump & (rng.uniform(size=raw.shape) < p.edge_drop)
+    u = rng.uniform(size=raw.shape)
+    if frame_rng is not None:
+        u = frame_rng.own.uniform(size=raw.shape)
+    drop = jump & (u < p.edge_drop)
     drop |= projector_shadow(np.where(valid, depth, np.inf), fx, p.baseline)
     n_holes = rng.poisson(p.holes)
     hole = np.zeros(raw.shape, np.uint8)
@@ -229,6 +236,39 @@ JITTER = {
 _PARAMS = {"structured_light": SensorParams, "active_stereo": StereoParams, "time_of_flight": TofParams}
 
 
+# A still scene seen for several frames: which part of each family's error is drawn anew per frame and which
+# repeats (the issue's split, from depth-sensors.md): structured light's error is bound to the fixed speckle
+# pattern and its disparity steps, so only the dropouts at depth steps flicker; active stereo's matching noise
+# mostly changes (this share of its variance), its texture-bound holes do not; time of flight's shot noise and
+# weak-return dropouts change, its multipath and mixed pixels follow the geometry.
+STEREO_TEMPORAL_SHARE = 0.8
+
+
+@dataclass
+class FrameDraws:
+    """The extra draws of frame k >= 1 of a still scene: ``own`` its own, ``scene`` the same for every such frame
+    (what frame 0's draws imply about the part that repeats)."""
+
+    scene: np.random.Generator
+    own: np.random.Generator
+
+
+def still_scene(apply, rng: np.random.Generator, frames: int, key: tuple[int, ...]
+                ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """``frames`` frames of one still scene: ``apply(rng, frame_rng)`` once as the sample (``frame_rng`` None, so
+    frame 0 and the draws after it are exactly those of a single frame), then for frames 1.. again from a copy of
+    ``rng``'s state (the scene's draws repeat) with :class:`FrameDraws` seeded by ``(*key, 0)`` and ``(*key, k)``
+    for the draws that change from frame to frame."""
+    start = copy.deepcopy(rng.bit_generator.state)
+    first = apply(rng, None)
+    rest = []
+    for k in range(1, frames):
+        again = np.random.Generator(type(rng.bit_generator)())
+        again.bit_generator.state = copy.deepcopy(start)
+        rest.append(apply(again, FrameDraws(np.random.default_rng([*key, 0]), np.random.default_rng([*key, k]))))
+    return first, rest
+
+
 def family_params(family: str, rng: np.random.Generator | None = None):
     """The default parameters of ``family``; with ``rng``, each parameter in JITTER drawn uniformly in its range."""
     if family not in _PARAMS:
@@ -245,22 +285,23 @@ def family_params(family: str, rng: np.random.Generator | None = None):
 
 def apply_family(family: str, depth: np.ndarray, fx: float, rng: np.random.Generator,
                  albedo: np.ndarray | None = None, normals: np.ndarray | None = None,
-                 params=None) -> np.ndarray:
+                 params=None, frame_rng: FrameDraws | None = None) -> np.ndarray:
     """Measured depth (float32 metres, 0 = no reading) from an ideal depth frame by the model of ``family``.
 
     structured_light is ``apply_sensor`` unchanged (albedo and normals unused); active_stereo is
     ``apply_stereo`` (normals unused: it estimates the incidence from the depth); time_of_flight is
-    ``apply_tof``. ``params`` defaults to ``family_params(family)``.
+    ``apply_tof``. ``params`` defaults to ``family_params(family)``. ``frame_rng``: the draws of another frame
+    of the same still scene (:func:`still_scene`).
     """
     p = family_params(family) if params is None else params
     if family in _PARAMS and not isinstance(p, _PARAMS[family]):
         raise TypeError(f"{family} takes {_PARAMS[family].__name__}, not {type(p).__name__}")
     if family == "structured_light":
-        return apply_sensor(depth, fx, rng, p)
+        return apply_sensor(depth, fx, rng, p, frame_rng)
     if family == "active_stereo":
-        return apply_stereo(depth, fx, rng, p, albedo=albedo)
+        return apply_stereo(depth, fx, rng, p, albedo=albedo, frame_rng=frame_rng)
     if family == "time_of_flight":
-        return apply_tof(depth, fx, rng, p, albedo=albedo, normals=normals)
+        return apply_tof(depth, fx, rng, p, albedo=albedo, normals=normals, frame_rng=frame_rng)
     raise ValueError(f"unknown sensor family {family!r}; one of {SENSOR_FAMILIES}")
 
 
@@ -351,7 +392,7 @@ def _quantise(z: np.ndarray, unit: float) -> np.ndarray:
 
 
 def apply_stereo(depth: np.ndarray, fx: float, rng: np.random.Generator, p: StereoParams = StereoParams(),
-                 albedo: np.ndarray | None = None) -> np.ndarray:
+                 albedo: np.ndarray | None = None, frame_rng: FrameDraws | None = None) -> np.ndarray:
     """Active stereo (RealSense D4xx) measured depth: float32 metres, 0 = no reading.
 
     Model: block matching fattens foreground objects by about half its window, part of the fattened
@@ -360,7 +401,10 @@ def apply_stereo(depth: np.ndarray, fx: float, rng: np.random.Generator, p: Ster
     blurred over ``noise_corr`` px); speckle holes where a correlated random field exceeds a
     threshold that falls with the return albedo*cos/z^2 (dark or grazing surfaces, [BKM]); the
     right imager's occlusion shadow (baseline B, left of nearer objects) and the left band
-    u < B fx/z it does not overlap [DS]; range cut and 1 mm output unit [AG].
+    u < B fx/z it does not overlap [DS]; range cut and 1 mm output unit [AG]. ``frame_rng``: another frame of
+    the same still scene (:func:`still_scene`): ``STEREO_TEMPORAL_SHARE`` of the disparity noise's variance is
+    drawn anew, the rest, the fattening and the holes (tied to the cloth's texture under the fixed projector
+    pattern) repeat.
     """
     z0, valid = _ideal(depth)
     h, w = z0.shape
@@ -380,6 +424,12 @@ def apply_stereo(depth: np.ndarray, fx: float, rng: np.random.Generator, p: Ster
     # axial noise constant in disparity (d = fx B / z), patchy like the real error
     fb = np.float32(fx * p.baseline)
     n = _gauss_noise((h, w), p.noise_corr, rng)
+    if frame_rng is not None:
+        # frame 0's field n is one frame's sum sqrt(1-s) S + sqrt(s) T of the scene's part S and its own T; S
+        # given n is sqrt(1-s) n + sqrt(s) z (z drawn once per scene), so every pair of frames correlates by 1-s
+        a, b = np.float32(math.sqrt(1 - STEREO_TEMPORAL_SHARE)), np.float32(math.sqrt(STEREO_TEMPORAL_SHARE))
+        shared = a * n + b * _gauss_noise((h, w), p.noise_corr, frame_rng.scene)
+        n = a * shared + b * _gauss_noise((h, w), p.noise_corr, frame_rng.own)
     with np.errstate(divide="ignore", invalid="ignore"):
         disp = fb / z + np.float32(p.subpixel) * n
         meas = np.where(valid & (disp > 0), fb / disp, 0.0).astype(np.float32)
@@ -468,7 +518,8 @@ def tof_sigma(z: np.ndarray | float, p: TofParams = TofParams(), cos: np.ndarray
 
 
 def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofParams = TofParams(),
-              albedo: np.ndarray | None = None, normals: np.ndarray | None = None) -> np.ndarray:
+              albedo: np.ndarray | None = None, normals: np.ndarray | None = None,
+              frame_rng: FrameDraws | None = None) -> np.ndarray:
     """Time-of-flight (Azure Kinect / Kinect v2) measured depth: float32 metres, 0 = no reading.
 
     Model: optional lateral blur; mixed pixels where a 3x3 neighbourhood spans a depth step read a
@@ -478,7 +529,9 @@ def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofPara
     (+ the incidence term) [FAN], times sqrt(albedo_ref/albedo) (shot noise, [AKDC]); dropouts where
     the return albedo*cos/z^2 is weak (dark, grazing, far) or saturates [AKDC]; range cut [AKHW] and
     1 mm output unit. No occlusion shadow: the illumination is nearly co-axial with the camera.
-    ``normals``: see ``incidence_cos``.
+    ``normals``: see ``incidence_cos``. ``frame_rng``: another frame of the same still scene
+    (:func:`still_scene`): the shot noise and the weak-return dropouts (photon counts) are drawn anew; mixed
+    pixels and multipath follow the geometry and repeat.
     """
     z0, valid = _ideal(depth)
     h, w = z0.shape
@@ -508,7 +561,10 @@ def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofPara
         drop |= c > p.multipath_max
     # axial noise from the photon count: Fankhauser's curve, more on dark pixels
     sd = tof_sigma(z0, p, cos, albedo)
-    z += rng.standard_normal((h, w), dtype=np.float32) * sd
+    shot = rng.standard_normal((h, w), dtype=np.float32)
+    if frame_rng is not None:
+        shot = frame_rng.own.standard_normal((h, w), dtype=np.float32)
+    z += shot * sd
     # weak (or saturated) return: dark cloth, grazing folds and long range drop first
     rho = np.float32(p.albedo) if albedo is None else np.clip(np.asarray(albedo, np.float32), 1e-3, None)
     sig = rho * cos / np.maximum(z0, np.float32(1e-3)) ** 2
@@ -517,7 +573,10 @@ def apply_tof(depth: np.ndarray, fx: float, rng: np.random.Generator, p: TofPara
     if cand.size:
         ratio = np.maximum(sig.ravel()[cand], 1e-9) / p.signal_min
         pdrop = 1.0 / (1.0 + ratio ** p.signal_sharpness)
-        drop.ravel()[cand[rng.random(cand.size) < pdrop]] = True
+        u = rng.random(cand.size)
+        if frame_rng is not None:
+            u = frame_rng.own.random(cand.size)
+        drop.ravel()[cand[u < pdrop]] = True
     drop |= sig > p.signal_max
     meas = _quantise(np.where(valid, z, 0.0).astype(np.float32), p.depth_unit)
     drop |= (meas < p.min_z) | (meas > p.max_z)

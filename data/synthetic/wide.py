@@ -189,7 +189,7 @@ def _second_cloth(cam: Camera, towel_xy: np.ndarray, towel_r: float, rng: np.ran
 def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> tuple[dict, dict]:
     """One draw of the wide profile: arrays (depth, rgb, labels, render, cloth, camera) and the meta record."""
     from data.synthetic.common import _low_sat_colour, corner_records, labels_from_render, round_floats
-    from data.synthetic.sensor import apply_family, family_params
+    from data.synthetic.sensor import apply_family, family_params, still_scene
 
     w = WideParams.from_overrides(params.wide)
     crop = DEFAULT_CROP
@@ -247,7 +247,9 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
     albedo[rend.tape >= 0] = 0.6
     # only time of flight reads the normals (the others take the incidence from depth or ignore it)
     normals = _camera_normals(rend, cam) if family == "time_of_flight" else None
-    depth = apply_family(family, rend.depth, cam.fx, rng, albedo=albedo, normals=normals, params=sensor)
+    depth, still = still_scene(lambda r, fr: apply_family(family, rend.depth, cam.fx, r, albedo=albedo,
+                                                          normals=normals, params=sensor, frame_rng=fr),
+                               rng, params.frames, (params.seed, index, attempt))
     light = np.array([rng.normal(0, 0.35), rng.normal(0, 0.35), 1.0])
     light /= np.linalg.norm(light)
     ambient = float(rng.uniform(0.3, 0.5))
@@ -274,7 +276,8 @@ def attempt_wide(params, index: int, attempt: int, rng: np.random.Generator) -> 
                     "light": np.round(light, 6).tolist(), "ambient": round(ambient, 6)},
         "corners": corner_records(cloth, cam, rend, labels, counts),
     }
-    return {"depth": depth, "rgb": rgb, "labels": labels, "render": rend, "cloth": cloth, "camera": cam}, meta
+    return {"depth": depth, "frames": still, "rgb": rgb, "labels": labels, "render": rend, "cloth": cloth,
+            "camera": cam}, meta
 
 
 def _camera_normals(rend, cam: Camera) -> np.ndarray:
