@@ -6,7 +6,9 @@ picture goes to a window when a display exists, or to ``--video FILE.mp4`` / ``-
 With ``--source ros --publish`` the detections are also published as ROS messages (the
 node of utils/live/ros_node.py). The crop, input size and channels come from the checkpoint (``--crop`` and
 ``--input_size`` read it with another crop box or input size, as main.py's flags do).
-SIGINT and SIGTERM end the run after the current frame, with the summary line.
+``--average N`` runs the detector on the per-pixel median of the last N frames of a still scene
+(utils/live/average.py), restarted when the scene moves. SIGINT and SIGTERM end the run after the current frame,
+with the summary line.
 See docs/realtime.md.
 """
 
@@ -30,6 +32,7 @@ from data.files.errors import DatasetError, UserError
 from utils.checkpoint import CheckpointError
 from utils.config import Parser, flag_kwargs, str2bool
 from utils.heatmaps.peaks import MIN_DISTANCE
+from utils.live.average import AVERAGE, RESET_FRAC, RESET_MM, DepthAverager
 from utils.live.frames import CAMERA_TIMEOUT, DEPTH_SCALE, MAX_DT
 from utils.live.inference import (
     DEFAULT_THRESHOLD,
@@ -46,6 +49,16 @@ from utils.optional import MissingPackageError
 
 EXIT_BAD_INPUT = 2
 RED, GREEN = (255, 0, 0), (0, 255, 0)
+
+
+def or_default(kind: type, default):
+    """argparse type: ``kind``, with an empty value read as ``default``. The launch files pass ``--flag=$(arg x)``
+    with an empty default, so that the default stays here, in the flag, and is not copied into them."""
+    def parse(text: str):
+        return default if text == "" else kind(text)
+
+    parse.__name__ = kind.__name__  # argparse names it in "invalid int value: 'x'"
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,6 +86,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--crop", **{**crop, "default": "", "help": crop["help"] + "; applies to --compare too (default: "
                                                                                "the checkpoint's crop%(default)s)"})
     ap.add_argument("--window", type=int, default=DEPTH_WINDOW, help="depth median over a (2W+1)-square window")
+    ap.add_argument("--average", type=or_default(int, AVERAGE), default=AVERAGE, metavar="N",
+                    help="run on the per-pixel median of the valid depth of the last N frames (a still scene: "
+                         "frame-to-frame noise falls about as 1/sqrt(N)), restarted when the scene moves; "
+                         "1 = each frame as it is")
+    ap.add_argument("--average_reset_mm", type=or_default(float, RESET_MM), default=RESET_MM, metavar="MM",
+                    help="--average: a pixel moved when the new frame differs from the window's median there by "
+                         "more than this")
+    ap.add_argument("--average_reset_frac", type=or_default(float, RESET_FRAC), default=RESET_FRAC, metavar="F",
+                    help="--average: the window restarts when more than this fraction of the pixels with a reading "
+                         "in both moved (1: only when no pixel has one in both)")
     ap.add_argument("--intrinsics", default=None,
                     help="fx,fy,cx,cy in full-frame pixels (default: the bag's camera_info, else Xtion "
                          + ",".join(str(v) for v in XTION_INTRINSICS) + ")")
@@ -228,6 +251,9 @@ def check_args(args: argparse.Namespace) -> None:
     rules = [("threshold", args.threshold > 0, "must be greater than 0"),
              ("max_corners", args.max_corners >= 1, "must be at least 1"),
              ("window", args.window >= 0, "must be 0 or more"),
+             ("average", args.average >= 1, "must be at least 1 (1 = no averaging)"),
+             ("average_reset_mm", args.average_reset_mm > 0, "must be greater than 0"),
+             ("average_reset_frac", 0 <= args.average_reset_frac <= 1, "must be in [0, 1]"),
              ("min_distance", args.min_distance > 0, "must be greater than 0"),
              ("video_fps", args.video_fps > 0, "must be greater than 0"),
              ("max_dt", args.max_dt > 0, "must be greater than 0"),
@@ -349,6 +375,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
     print(f"{src.description}; model {det.name} ({args.backend}, input {det.spec.input_size} px, "
           f"{det.spec.channels}, crop {det.spec.crop or 'none'}); threshold {args.threshold}", file=sys.stderr)
     log, log_b = LatencyLog(), LatencyLog()
+    averager = DepthAverager(args.average, args.average_reset_mm, args.average_reset_frac)
     n = 0
     t0 = time.perf_counter()
     interrupted = False
@@ -359,15 +386,22 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
             for d in (det, det_b):
                 if d is not None:
                     d.intrinsics = intr or src.intrinsics or XTION_INTRINSICS  # ROS camera_info may come late
-            res = det.detect(frame.depth_m, frame.rgb)
+            ta = time.perf_counter()
+            depth, used = averager.add(frame.depth_m)  # --average 1: frame.depth_m itself
+            ta = time.perf_counter() - ta
+            res = det.detect(depth, frame.rgb)
+            res.timings["preprocess"] += ta  # averaging prepares the input too: the stages still add up to the total
             log.add(res.timings)
-            rec = detection_record(n, frame.t, res.corners)
+            rec = detection_record(n, frame.t, res.corners, frames_averaged=used)
             res_b = None
             if det_b is not None:
-                res_b = det_b.detect(frame.depth_m, frame.rgb)
+                res_b = det_b.detect(depth, frame.rgb)
+                res_b.timings["preprocess"] += ta
                 log_b.add(res_b.timings)
                 rec["compare_corners"] = [c.as_dict() for c in res_b.corners]
             caption = f"frame {n}  {sum(res.timings.values()) * 1000:.0f} ms  {len(res.corners)} corners"
+            if args.average > 1:
+                caption += f"  median of {used}"
             if publisher is not None:
                 publisher.publish(frame, res, rec, caption)
             jsonl.write(json.dumps(rec) + "\n")
@@ -386,7 +420,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
             jsonl.close()
     if det_b is not None:
         print(f"compare {det_b.name}: " + log_b.summary(wall), file=summary_to)
-    extra = [x.summary() for x in (src, publisher) if hasattr(x, "summary")]
+    extra = [x.summary() for x in (src, publisher, averager if args.average > 1 else None) if hasattr(x, "summary")]
     print("; ".join([log.summary(wall), *extra]), file=summary_to, flush=True)
     if stop.requested:
         return 128 + stop.signum

@@ -600,7 +600,7 @@ def test_node_publishes_the_corners_of_the_folder_run(ros_env, ckpt, frames_dir,
     by_t = {round(j["t"], 6): j for j in got["json"]}
     for p in poses:
         j = by_t[round(p["stamp"], 6)]
-        assert set(j) == {"frame", "t", "corners"}
+        assert set(j) == {"frame", "t", "frames_averaged", "corners"} and j["frames_averaged"] == 1  # no --average
         assert j["corners"] == reference[stamps[p["stamp"]]]["corners"]
     for m in got["markers"]:  # clear the last frame's markers, then a sphere and a label per grasp point
         assert m["actions"][0] == 3 and all(t in (2, 9) for t in m["types"][1:])

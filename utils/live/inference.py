@@ -137,9 +137,11 @@ def backproject(frame_rc: Sequence[float], z: float, intrinsics: Sequence[float]
     return ((frame_rc[1] - cx) * z / fx, (frame_rc[0] - cy) * z / fy, z)
 
 
-def detection_record(frame: int, t: float, corners: Sequence[Corner]) -> dict:
-    """One JSON line of the real-time output (schema in docs/realtime.md)."""
-    return {"frame": int(frame), "t": _round_to(t, 6), "corners": [c.as_dict() for c in corners]}
+def detection_record(frame: int, t: float, corners: Sequence[Corner], frames_averaged: int = 1) -> dict:
+    """One JSON line of the real-time output (schema in docs/realtime.md). ``frames_averaged`` is there without
+    ``--average`` too (1), so that every consumer reads one schema."""
+    return {"frame": int(frame), "t": _round_to(t, 6), "frames_averaged": int(frames_averaged),
+            "corners": [c.as_dict() for c in corners]}
 
 
 def percentile_ms(values: Sequence[float], q: float) -> float:

@@ -1,6 +1,7 @@
 """ROS 2: the towel corner detector on an Xtion's topics (openni2_camera), publishing grasp points.
 
     ros2 launch utils/ros_launch/towel_corners.launch.py [ckpt:=PATH] [camera:=camera] [python:=python3] [crop:=none]
+        [average:=N] [average_reset_mm:=MM] [average_reset_frac:=F]
 
 The ROS 2 openni2_camera driver (``ros2 launch openni2_camera camera_only.launch.py``, with
 ``depth_registration: true``) publishes the registered depth on ``/camera/depth/image_raw`` and its
@@ -27,10 +28,16 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("threshold", default_value="0.3"),
         # empty: the checkpoint's crop box (realtime.py reads an empty --crop= as not given)
         DeclareLaunchArgument("crop", default_value=""),
+        # empty too: realtime.py's defaults (1 = no averaging, and its reset rule's)
+        DeclareLaunchArgument("average", default_value=""),
+        DeclareLaunchArgument("average_reset_mm", default_value=""),
+        DeclareLaunchArgument("average_reset_frac", default_value=""),
         ExecuteProcess(
             cmd=[arg("python"), str(ROOT / "realtime.py"), "--ckpt", arg("ckpt"), "--source", "ros", "--publish",
                  "--display", "off", "--jsonl", "/dev/null",
                  "--depth_topic", ["/", camera, "/depth/image_raw"], "--rgb_topic", ["/", camera, "/rgb/image_raw"],
-                 "--threshold", arg("threshold"), ["--crop=", arg("crop")]],
+                 "--threshold", arg("threshold"), ["--crop=", arg("crop")], ["--average=", arg("average")],
+                 ["--average_reset_mm=", arg("average_reset_mm")],
+                 ["--average_reset_frac=", arg("average_reset_frac")]],
             output="screen", sigterm_timeout="2", sigkill_timeout="2"),
     ])

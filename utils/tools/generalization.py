@@ -74,13 +74,14 @@ class Row:
     def slug(self) -> str:
         return f"{self.number:03d}_{self.factor}_{self.value}"
 
-    def gen_params(self, num: int, seed: int | None = None):
+    def gen_params(self, num: int, seed: int | None = None, frames: int = 1):
         """The generator's parameters: every sample in val_dataset/ (val_fraction 1); ``seed`` replaces the row's
-        own (a tuning set drawn like the row, :func:`data.synthetic.seeds.tuning_seed`)."""
+        own (a tuning set drawn like the row, :func:`data.synthetic.seeds.tuning_seed`); ``frames`` > 1 adds the
+        still scenes' later frames (the samples stay the row's)."""
         from data.synthetic.generate import GenParams
 
         return GenParams(num=num, seed=self.seed if seed is None else seed, engine=self.engine, profile=self.profile,
-                         wide={k: v for k, v in self.wide}, val_fraction=1.0)
+                         wide={k: v for k, v in self.wide}, val_fraction=1.0, frames=frames)
 
     def matches(self, sample: dict, params: dict | None = None) -> bool:
         """Whether a sample's meta record has this row's factor value (``params``: its dataset's meta params)."""
@@ -149,24 +150,26 @@ def generator_code_hash() -> str:
     return h.hexdigest()[:16]
 
 
-def row_record(row: Row, num: int, seed: int | None = None) -> dict:
+def row_record(row: Row, num: int, seed: int | None = None, frames: int = 1) -> dict:
     """Everything a generated row depends on; a cached row is reused only when this is equal."""
     from data.synthetic.generate import GENERATOR_VERSION
 
     return json.loads(json.dumps({"row": row.key, "number": row.number,
-                                  "params": row.gen_params(num, seed).to_dict(),
+                                  "params": row.gen_params(num, seed, frames).to_dict(),
                                   "generator_version": GENERATOR_VERSION, "code": generator_code_hash()}))
 
 
-def ensure_row(row: Row, num: int, cache: Path, workers: int = 1, seed: int | None = None) -> tuple[Path, bool]:
+def ensure_row(row: Row, num: int, cache: Path, workers: int = 1, seed: int | None = None,
+               frames: int = 1) -> tuple[Path, bool]:
     """The row's dataset folder in ``cache``, generated unless a complete one with equal parameters is there.
 
-    ``seed`` replaces the row's benchmark seed (a tuning set). Returns (folder, whether it was generated now).
+    ``seed`` replaces the row's benchmark seed (a tuning set); ``frames``: see :meth:`Row.gen_params`. Returns
+    (folder, whether it was generated now).
     """
     from data.synthetic.generate import STATE_DIR, generate
 
     folder = Path(cache) / row.slug
-    want = row_record(row, num, seed)
+    want = row_record(row, num, seed, frames)
     rec_file = folder / ROW_FILE
     if rec_file.is_file() and (folder / "meta.json").is_file() and (folder / "val_dataset").is_dir():
         try:
@@ -183,7 +186,7 @@ def ensure_row(row: Row, num: int, cache: Path, workers: int = 1, seed: int | No
     except (OSError, ValueError):
         resume = False
     _write_json(pending, want)
-    generate(folder, row.gen_params(num, seed), workers=max(1, workers), force=not resume, resume=resume,
+    generate(folder, row.gen_params(num, seed, frames), workers=max(1, workers), force=not resume, resume=resume,
              progress=False)
     _write_json(rec_file, want)
     pending.unlink()
