@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD,
                     help="a corner's heatmap peak must reach this (targets peak at 1.0)")
     ap.add_argument("--max_corners", type=int, default=MAX_CORNERS, help="at most this many corners per frame")
+    ap.add_argument("--min_p", type=float, default=0.0,
+                    help="only corners whose calibrated probability (JSON 'p': within 8 px of a corner) reaches "
+                         "this; needs a calibrated checkpoint (python -m utils.tools.calibrate)")
     ap.add_argument("--min_distance", type=float, default=MIN_DISTANCE,
                     help="min distance between corners, crop pixels")
     ap.add_argument("--subpixel", type=str2bool, default=True, metavar="BOOL", nargs="?", const=True,
@@ -169,6 +172,10 @@ def draw_detection(det: Detection, other: Detection | None = None, caption: str 
         hm = afmhot(heat)
         pts = np.array([c.crop_rc for c in det.corners]).reshape(-1, 2)
         view = draw_peaks(_base(det), pts)
+        for c in det.corners:  # the calibrated probability beside each corner, where the checkpoint has one
+            if c.p is not None:
+                org = (int(round(c.crop_rc[1])) + 7, int(round(c.crop_rc[0])) - 5)
+                cv2.putText(view, f"{c.p:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
     else:
         heat_b = np.clip(other.heat_in_crop(), 0, 1)
         hm = (np.stack([heat, heat_b, np.zeros_like(heat)], axis=-1) * 255).astype(np.uint8)
@@ -250,6 +257,7 @@ def check_args(args: argparse.Namespace) -> None:
     """One line naming the flag for a value out of range (NaN and infinity included)."""
     rules = [("threshold", args.threshold > 0, "must be greater than 0"),
              ("max_corners", args.max_corners >= 1, "must be at least 1"),
+             ("min_p", 0 <= args.min_p <= 1, "must be in [0, 1]"),
              ("window", args.window >= 0, "must be 0 or more"),
              ("average", args.average >= 1, "must be at least 1 (1 = no averaging)"),
              ("average_reset_mm", args.average_reset_mm > 0, "must be greater than 0"),
@@ -335,7 +343,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
         raise UserError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
                          "use --video FILE.mp4 or --frames DIR")
     kw = {"threshold": args.threshold, "max_corners": args.max_corners, "min_distance": args.min_distance,
-          "subpixel": args.subpixel, "window": args.window}
+          "subpixel": args.subpixel, "window": args.window, "min_p": args.min_p}
     det = CornerDetector.from_checkpoint(args.ckpt, backend=args.backend, onnx_path=args.onnx,
                                          precision=args.precision, device=args.device,
                                          compile=args.compile, input_size=args.input_size, crop=args.crop, **kw)

@@ -26,6 +26,7 @@ from data.samples.letterbox import Letterbox
 from data.samples.preprocess import PreprocessSpec, preprocess
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
 from utils.heatmaps.subpixel import refine_peaks
+from utils.metrics.calibration import probability
 
 # OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
 XTION_INTRINSICS = (570.3422, 570.3422, 319.5, 239.5)
@@ -58,13 +59,15 @@ class Corner:
     frame_rc: tuple[float, float]
     depth_m: float | None
     xyz_m: tuple[float, float, float] | None
+    p: float | None = None  # calibrated probability of a corner within 8 px (None: the checkpoint has no calibration)
 
     def as_dict(self) -> dict:
         r = _round_to
         return {"score": r(self.score, 4), "crop_rc": [r(v, 2) for v in self.crop_rc],
                 "frame_rc": [r(v, 2) for v in self.frame_rc],
                 "depth_m": None if self.depth_m is None else r(self.depth_m, 4),
-                "xyz_m": None if self.xyz_m is None else [r(v, 4) for v in self.xyz_m]}
+                "xyz_m": None if self.xyz_m is None else [r(v, 4) for v in self.xyz_m],
+                "p": None if self.p is None else r(self.p, 3)}
 
 
 @dataclass
@@ -300,7 +303,12 @@ class CornerDetector:
     def __init__(self, spec: InputSpec, net: Network, *, threshold: float = DEFAULT_THRESHOLD,
                  max_corners: int = MAX_CORNERS, min_distance: float = MIN_DISTANCE, subpixel: bool = True,
                  intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = DEPTH_WINDOW,
-                 device: torch.device | None = None, name: str = "model"):
+                 device: torch.device | None = None, name: str = "model", calibration: dict | None = None,
+                 min_p: float = 0.0):
+        if min_p > 0 and calibration is None:
+            raise UserError(f"--min_p {min_p}: {name} has no peak calibration (python -m utils.tools.calibrate "
+                            f"adds one)")
+        self.calibration, self.min_p = calibration, float(min_p)
         self.spec, self.net = spec, net
         self.threshold, self.max_corners, self.min_distance = float(threshold), int(max_corners), float(min_distance)
         self.subpixel = bool(subpixel)
@@ -336,7 +344,10 @@ class CornerDetector:
             dev = torch.device("cpu")
         else:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
-        return cls(spec, net, device=dev, name=str(ckpt), **kw)  # the path as given: two model.pth tell apart
+        from utils.checkpoint import read_checkpoint
+
+        calibration = read_checkpoint(ckpt).get("calibration")
+        return cls(spec, net, device=dev, name=str(ckpt), calibration=calibration, **kw)  # the path as given
 
     def peaks(self, heat: torch.Tensor, geom: Letterbox, shape: tuple[int, int] | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -373,14 +384,20 @@ class CornerDetector:
         off = self.spec.offset
         h, w = prep.depth_m.shape[:2]
         keep = on_image(pk, prep.geom, (h, w))
-        for rc, v in zip(prep.geom.to_image(np.asarray(pk).reshape(-1, 2)[keep]), np.asarray(vals)[keep]):
+        # the features are those of the ranked peaks as evaluation saw them, so p is taken before any is dropped
+        probs = (probability(self.calibration, np.asarray(vals, dtype=np.float64)) if self.calibration is not None
+                 else np.full(len(vals), np.nan))
+        for rc, v, p in zip(prep.geom.to_image(np.asarray(pk).reshape(-1, 2)[keep]), np.asarray(vals)[keep],
+                            probs[keep]):
+            if self.calibration is not None and p < self.min_p:
+                continue
             crop_rc = (min(max(float(rc[0]), 0.0), h - 1.0), min(max(float(rc[1]), 0.0), w - 1.0))
             frame_rc = (crop_rc[0] + off[0], crop_rc[1] + off[1])
             z = window_median_depth(prep.depth_m, crop_rc, self.window)
             if z is not None:
                 z = _round_to(z, 4)  # rounded first so that xyz_m[2] == depth_m exactly in the output
             xyz = None if z is None else backproject(frame_rc, z, self.intrinsics)
-            out.append(Corner(float(v), crop_rc, frame_rc, z, xyz))
+            out.append(Corner(float(v), crop_rc, frame_rc, z, xyz, None if self.calibration is None else float(p)))
         return out
 
     def detect(self, depth_m: np.ndarray, rgb: np.ndarray | None = None) -> Detection:

@@ -13,6 +13,7 @@ from data.files.errors import DatasetError, UserError
 from data.samples.dataset import CornerDataset
 from utils.builders import data_config, load_for_inference, make_dataset, make_loader
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
+from utils.metrics.calibration import calibration_summary, format_calibration_line
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line
 from utils.runtime import emulated_bf16_warning, memory_format, pick_device, resolve_precision
@@ -65,6 +66,7 @@ class Evaluator:
     precision: str
     mem: torch.memory_format
     ev: EvalSettings
+    calibration: dict | None = None  # the checkpoint's peak calibration (utils/metrics/calibration.py)
 
     def dataset(self, folder: str | Path) -> CornerDataset:
         """A folder in the report's layout (imageN.csv with imageN.tif), read as the checkpoint was trained."""
@@ -79,7 +81,7 @@ class Evaluator:
 
 def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
     """The model of ``cfg.run.ckpt`` on the device and precision ``cfg`` asks for; ``cfg`` takes its settings."""
-    model, _ = load_for_inference(cfg.run.ckpt, cfg, given)
+    model, ckpt = load_for_inference(cfg.run.ckpt, cfg, given)
     validate_config(cfg, {k: f"from {cfg.run.ckpt}" for k in (*MODEL_KEYS, *DATA_KEYS) if k not in given})
     device = pick_device(cfg.run.device)
     precision = resolve_precision(cfg.run.precision, device)
@@ -87,7 +89,7 @@ def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
         print(note, file=sys.stderr)
     mem = memory_format(precision, device)
     model = model.to(device).to(memory_format=mem)
-    return Evaluator(cfg, model, device, precision, mem, EvalSettings.of(cfg))
+    return Evaluator(cfg, model, device, precision, mem, EvalSettings.of(cfg), ckpt.get("calibration"))
 
 
 def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> dict:
@@ -105,7 +107,9 @@ def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> 
         print(format_report_line(res.summary))
         f1 = f1_at(res.peaks, res.corners, cfg.eval.threshold, cfg.eval.f1_px)
         print(format_f1_line(f1, cfg.eval.f1_px))
-        results[split] = {**res.summary, **f1}
+        calib = calibration_summary(evaluator.calibration, res.peaks, res.corners)
+        print(format_calibration_line(calib))
+        results[split] = {**res.summary, **f1, **calib}
         if cfg.eval.save_imgs:
             n = save_pictures(ds, res, cfg.eval.output_dir, split)
             print(f"wrote {n} pictures to {cfg.eval.output_dir}")

@@ -15,7 +15,7 @@ import torch
 
 import realtime
 from data.files.crop import DEFAULT_CROP, FRAME_SHAPE
-from data.files.errors import DatasetError
+from data.files.errors import DatasetError, UserError
 from data.files.images import read_depth, write_depth_tif, write_rgb_png
 from data.samples.dataset import CornerDataset, DataConfig
 from data.samples.targets import gaussian_heatmap
@@ -94,6 +94,34 @@ def test_preprocessing_equals_the_dataset(tmp_path, channels):
             np.testing.assert_array_equal(p.geom.as_array(), ds[i]["geom"].numpy())
 
 
+def test_calibrated_probability_per_corner_and_min_p():
+    from utils.metrics.calibration import calibration_record, probability
+
+    spec = InputSpec(DEFAULT_CROP, 495, "dec")
+    crop_pts = np.array([[50.0, 100.0], [200.0, 300.0], [150.0, 450.0]])
+    scores = [1.0, 0.6, 0.35]
+    heat = np.zeros((495, 495), np.float32)
+    for p, s in zip(crop_pts, scores):
+        np.maximum(heat, s * gaussian_heatmap(p[None] + (95, 0), heat.shape, 7.0), out=heat)
+
+    def net(x: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(heat)[None, None]
+
+    rec = calibration_record(np.array([4.0, -2.0, 1.0]), -2.5, "test", 100)
+    depth = np.full(FRAME_SHAPE, 1.25, np.float32)
+    det = CornerDetector(spec, net, threshold=0.3, calibration=rec)
+    got = [c.p for c in det.detect(depth).corners]
+    want = probability(rec, np.array([c.score for c in det.detect(depth).corners]))
+    assert got == pytest.approx(list(want), abs=1e-6) and got[0] > got[1] > got[2]
+    assert json.loads(json.dumps(detection_record(0, 0.0, det.detect(depth).corners)))["corners"][1]["p"] == \
+        pytest.approx(round(want[1], 3))
+    cut = (want[1] + want[2]) / 2
+    kept = CornerDetector(spec, net, threshold=0.3, calibration=rec, min_p=cut).detect(depth).corners
+    assert [c.p for c in kept] == pytest.approx(list(want[:2]), abs=1e-6)  # the third is under --min_p
+    with pytest.raises(UserError, match="no peak calibration"):
+        CornerDetector(spec, net, min_p=0.5)
+
+
 # --- exact values through the heatmap seam ------------------------------------------------
 def test_injected_heatmap_gives_expected_pixels_depth_and_points():
     spec = InputSpec(DEFAULT_CROP, 495, "dec")  # 304x495 sits at rows 95..398 of the input, scale 1
@@ -134,7 +162,8 @@ def test_injected_heatmap_gives_expected_pixels_depth_and_points():
         assert got["xyz_m"] == pytest.approx([(fr[1] - 320) * z / 500, (fr[0] - 240) * z / 510, z], abs=1e-4)
         assert got["xyz_m"][2] == got["depth_m"]
     assert cs[2]["depth_m"] is None and cs[2]["xyz_m"] is None
-    assert set(cs[0]) == {"score", "crop_rc", "frame_rc", "depth_m", "xyz_m"}
+    assert set(cs[0]) == {"score", "crop_rc", "frame_rc", "depth_m", "xyz_m", "p"}
+    assert cs[0]["p"] is None  # this checkpoint has no calibration
     # at most max_corners, best first; nothing when the peak is under the threshold
     assert len(CornerDetector(spec, net, threshold=0.1, max_corners=2).detect(depth).corners) == 2
     assert len(CornerDetector(spec, net, threshold=0.1).detect(depth).corners) == 4
