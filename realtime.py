@@ -172,7 +172,12 @@ def draw_detection(det: Detection, other: Detection | None = None, caption: str 
         hm = afmhot(heat)
         pts = np.array([c.crop_rc for c in det.corners]).reshape(-1, 2)
         view = draw_peaks(_base(det), pts)
-        for c in det.corners:  # the calibrated probability beside each corner, where the checkpoint has one
+        for c in det.corners:  # the approach as an arrow into the corner, the calibrated probability beside it
+            if c.approach_deg is not None:
+                t = math.radians(c.approach_deg)
+                tip = (int(round(c.crop_rc[1])), int(round(c.crop_rc[0])))
+                tail = (int(round(c.crop_rc[1] + 22 * math.cos(t))), int(round(c.crop_rc[0] - 22 * math.sin(t))))
+                cv2.arrowedLine(view, tail, tip, (0, 255, 255), 1, cv2.LINE_AA, tipLength=0.3)
             if c.p is not None:
                 org = (int(round(c.crop_rc[1])) + 7, int(round(c.crop_rc[0])) - 5)
                 cv2.putText(view, f"{c.p:.2f}", org, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)

@@ -22,6 +22,7 @@ from data.files.images import read_depth, read_rgb
 from data.files.labels import read_corners_csv
 from data.files.layout import SampleFiles, list_samples
 from data.files.opencv import cv2
+from data.files.sidecar import read_approach
 from data.samples import transforms as T
 from data.samples.preprocess import PreprocessSpec, crop_and_normalise, preprocess
 from data.samples.targets import SIGMA, gaussian_heatmap
@@ -207,10 +208,17 @@ class CornerDataset(Dataset):
         p = preprocess(depth, cfg.spec, rgb=rgb, corners=corners, augment=aug)
         geom, corners = p.geom, p.corners
         target = gaussian_heatmap(geom.to_input(corners), (geom.size, geom.size), cfg.sigma * geom.scale)
+        # the corners' approach directions (sidecar): crop and letterbox keep angles, augmentation would not
+        approach = np.full(len(corners), np.nan)
+        f = self.files[idx]
+        if not cfg.augment and f.csv.with_suffix(".json").is_file():
+            names, _ = read_corners_csv(f.csv, shape=None)
+            approach = read_approach(f.csv, names)
         return {
             "image": p.x,
             "target": torch.from_numpy(target)[None],
             "corners": torch.from_numpy(corners.astype(np.float32)),
+            "approach": torch.from_numpy(approach.astype(np.float32)),
             "geom": torch.from_numpy(geom.as_array()),
             "index": idx,
         }
@@ -220,12 +228,16 @@ def collate(batch: list[dict]) -> dict:
     """Stack a batch; corner lists are padded with NaN rows to the longest."""
     k = max(b["corners"].shape[0] for b in batch)
     corners = torch.full((len(batch), k, 2), float("nan"))
+    approach = torch.full((len(batch), k), float("nan"))
     for i, b in enumerate(batch):
         corners[i, : b["corners"].shape[0]] = b["corners"]
+        if "approach" in b:
+            approach[i, : b["approach"].shape[0]] = b["approach"]
     return {
         "image": torch.stack([b["image"] for b in batch]),
         "target": torch.stack([b["target"] for b in batch]),
         "corners": corners,
+        "approach": approach,
         "geom": torch.stack([b["geom"] for b in batch]),
         "index": torch.tensor([b["index"] for b in batch]),
     }

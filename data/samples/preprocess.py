@@ -157,6 +157,7 @@ def preprocess(depth_m: np.ndarray | None, spec: PreprocessSpec, *, rgb: np.ndar
 
 # --- depth normalisation ---------------------------------------------------------------------
 DEPTH_NORMS = ("max", "height", "plane")
+HEIGHT_NORMS = ("height", "plane")  # those whose output is the height above the table (approach estimates read it)
 HEIGHT_RANGE_M = 0.08  # `height` mode: 0..8 cm above the table fills [0, 1]
 
 

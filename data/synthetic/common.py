@@ -51,11 +51,13 @@ def round_floats(obj):
 def corner_records(cloth, cam, rend, labels: np.ndarray, counts: np.ndarray, crop=DEFAULT_CROP) -> dict:
     """Per tape colour: the label, the geometric corner in crop pixels, the tape pixels seen in the crop,
     the pixels the tape would cover unoccluded, and the seen fraction (the meta record's ``corners``)."""
+    from data.synthetic.approach import corner_approaches
     from data.synthetic.render import tape_footprint
 
     geo = cam.project(cloth.corners())[:, :2] - np.array([crop.top, crop.left])
     seen_full = np.array([np.count_nonzero(rend.tape == k) for k in range(4)])
     foot = np.array([tape_footprint(cloth, cam, k) for k in range(4)])
+    approach = corner_approaches(cloth.verts, cam, (crop.top, crop.left))
     return {
         name: {
             "label": None if not np.isfinite(labels[k, 0]) else [round(float(v), 3) for v in labels[k]],
@@ -63,6 +65,20 @@ def corner_records(cloth, cam, rend, labels: np.ndarray, counts: np.ndarray, cro
             "tape_px_in_crop": int(counts[k]),
             "tape_px_unoccluded": int(foot[k]),
             "seen_fraction": round(float(seen_full[k]) / foot[k], 4) if foot[k] else 0.0,
+            "approach_deg": approach[k]["approach_deg"],
+            "approach_xyz": approach[k]["approach_xyz"],
         }
         for k, name in enumerate(COLORS)
     }
+
+
+SIDECAR_VERSION = 1  # the interop sidecar's (data/interop/common.py), with the generator's fields added
+
+
+def sample_sidecar(corners: dict) -> dict:
+    """``imageN.json`` of a generated sample: per corner its label, geometric tip and approach direction (what
+    the report's CSV cannot hold; datasets without it load as before)."""
+    return {"version": SIDECAR_VERSION, "source": "data.synthetic",
+            "corners": [{"name": name, "point": rec["label"], "direction": None, "in_frame": rec["label"] is not None,
+                         "tip": rec["geometric"], "approach_deg": rec["approach_deg"],
+                         "approach_xyz": rec["approach_xyz"]} for name, rec in corners.items()]}

@@ -27,7 +27,7 @@ from data.files.errors import UserError
 from data.files.images import write_depth_tif, write_rgb_png
 from data.files.labels import COLORS, write_corners_csv
 from data.synthetic.cloth import Cloth, place
-from data.synthetic.common import _low_sat_colour, corner_records, labels_from_render, round_floats
+from data.synthetic.common import _low_sat_colour, corner_records, labels_from_render, round_floats, sample_sidecar
 from data.synthetic.render import Camera, render, shade_rgb
 from data.synthetic.sensor import SensorParams, apply_sensor, still_scene
 
@@ -180,13 +180,14 @@ def _write_sample(out: Path, split: str, index: int, params: GenParams) -> dict:
     write_depth_tif(part / f"{name}.tif", arrays["depth"], params.depth_format, durable=False)
     write_rgb_png(part / f"{name}.png", arrays["rgb"], compress_level=1, fast=True, durable=False)
     write_corners_csv(part / f"{name}.csv", arrays["labels"], durable=False)
+    (part / f"{name}.json").write_text(json.dumps(sample_sidecar(meta["corners"]), indent=1) + "\n")
     if arrays.get("frames"):  # the still scene's later frames, in before the CSV that completes the sample
         (out / FRAMES_DIR).mkdir(exist_ok=True)
         for k, d in enumerate(arrays["frames"], start=1):
             write_depth_tif(part / f"{name}_{k:02d}.tif", d, params.depth_format, durable=False)
             os.replace(part / f"{name}_{k:02d}.tif", out / FRAMES_DIR / f"{name}_{k:02d}.tif")
     dest = out / f"{split}_dataset"
-    for ext in (".tif", ".png", ".csv"):
+    for ext in (".tif", ".png", ".json", ".csv"):  # the CSV last: it makes the sample
         os.replace(part / f"{name}{ext}", dest / f"{name}{ext}")
     # the record is the sample's commit mark for --resume
     rec = json.dumps(meta, sort_keys=True).encode()

@@ -23,7 +23,8 @@ import torch
 
 from data.files.errors import DatasetError, UserError
 from data.samples.letterbox import Letterbox
-from data.samples.preprocess import PreprocessSpec, preprocess
+from data.samples.preprocess import HEIGHT_NORMS, HEIGHT_RANGE_M, PreprocessSpec, preprocess
+from utils.heatmaps.approach import APPROACH_RADIUS, MIN_HEIGHT_M, approach_angles
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
 from utils.heatmaps.subpixel import refine_peaks
 from utils.metrics.calibration import probability
@@ -60,6 +61,7 @@ class Corner:
     depth_m: float | None
     xyz_m: tuple[float, float, float] | None
     p: float | None = None  # calibrated probability of a corner within 8 px (None: the checkpoint has no calibration)
+    approach_deg: float | None = None  # outward direction in the image (data/samples/angles.py); None: unknown
 
     def as_dict(self) -> dict:
         r = _round_to
@@ -67,7 +69,8 @@ class Corner:
                 "frame_rc": [r(v, 2) for v in self.frame_rc],
                 "depth_m": None if self.depth_m is None else r(self.depth_m, 4),
                 "xyz_m": None if self.xyz_m is None else [r(v, 4) for v in self.xyz_m],
-                "p": None if self.p is None else r(self.p, 3)}
+                "p": None if self.p is None else r(self.p, 3),
+                "approach_deg": None if self.approach_deg is None else r(self.approach_deg, 1)}
 
 
 @dataclass
@@ -387,8 +390,14 @@ class CornerDetector:
         # the features are those of the ranked peaks as evaluation saw them, so p is taken before any is dropped
         probs = (probability(self.calibration, np.asarray(vals, dtype=np.float64)) if self.calibration is not None
                  else np.full(len(vals), np.nan))
-        for rc, v, p in zip(prep.geom.to_image(np.asarray(pk).reshape(-1, 2)[keep]), np.asarray(vals)[keep],
-                            probs[keep]):
+        at = np.asarray(pk, dtype=np.float64).reshape(-1, 2)[keep]
+        if self.spec.depth and self.spec.depth_norm in HEIGHT_NORMS:  # channel 0 is the height above the table
+            angles = approach_angles(prep.x[0, 0].float().cpu().numpy(), at, APPROACH_RADIUS * prep.geom.scale,
+                                     MIN_HEIGHT_M / HEIGHT_RANGE_M)
+        else:
+            angles = np.full(len(at), np.nan)
+        for rc, v, p, a in zip(prep.geom.to_image(np.asarray(pk).reshape(-1, 2)[keep]), np.asarray(vals)[keep],
+                               probs[keep], angles):
             if self.calibration is not None and p < self.min_p:
                 continue
             crop_rc = (min(max(float(rc[0]), 0.0), h - 1.0), min(max(float(rc[1]), 0.0), w - 1.0))
@@ -397,7 +406,8 @@ class CornerDetector:
             if z is not None:
                 z = _round_to(z, 4)  # rounded first so that xyz_m[2] == depth_m exactly in the output
             xyz = None if z is None else backproject(frame_rc, z, self.intrinsics)
-            out.append(Corner(float(v), crop_rc, frame_rc, z, xyz, None if self.calibration is None else float(p)))
+            out.append(Corner(float(v), crop_rc, frame_rc, z, xyz, None if self.calibration is None else float(p),
+                              float(a) if np.isfinite(a) else None))
         return out
 
     def detect(self, depth_m: np.ndarray, rgb: np.ndarray | None = None) -> Detection:

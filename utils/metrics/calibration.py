@@ -121,8 +121,24 @@ def calibration_summary(record: dict | None, peaks: Sequence, corners: Sequence)
     return {"ece": expected_calibration_error(p_all, y_all), "ece_peaks": int(len(p_all))}
 
 
-def format_calibration_line(summary: dict) -> str:
-    """The evaluation's line after the report's two."""
-    if not summary["ece_peaks"]:
-        return " * Calibration: none in this checkpoint (python -m utils.tools.calibrate fits one)"
-    return f" * Calibration: ECE {summary['ece']:.3f} over {summary['ece_peaks']} peaks (p within 8 px of a corner)"
+def approach_summary(errors: Sequence[float]) -> dict:
+    """The evaluation's approach figures: median angle error (degrees) of the matched corners with a known
+    approach, over those the estimate gave one for, and how many that was."""
+    e = np.asarray(errors, dtype=np.float64).reshape(-1)
+    ok = e[np.isfinite(e)]
+    return {"approach_median_deg": float(np.median(ok)) if len(ok) else float("nan"),
+            "approach_estimated": int(len(ok)), "approach_matched": int(len(e))}
+
+
+def format_grasp_line(approach: dict, calib: dict) -> str:
+    """The evaluation's line after the report's two: the approach directions and the calibration."""
+    if approach["approach_matched"]:
+        a = (f" * Approach(deg): median error {approach['approach_median_deg']:.1f} over "
+             f"{approach['approach_estimated']} of {approach['approach_matched']} matched corners")
+    else:
+        a = " * Approach(deg): - (no matched corner with a known approach: sidecars imageN.json give it)"
+    if calib["ece_peaks"]:
+        c = f" * Calibration: ECE {calib['ece']:.3f} over {calib['ece_peaks']} peaks (p within 8 px of a corner)"
+    else:
+        c = " * Calibration: none in this checkpoint (python -m utils.tools.calibrate fits one)"
+    return f"{a}\t{c}"

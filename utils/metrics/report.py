@@ -14,16 +14,15 @@ N_PRECISION = 4
 MATCH_PX = 8.0  # the report's true-positive radius, cropped-frame pixels; the flag's default and every caller's
 
 
-def match_peaks(peaks: np.ndarray, corners: np.ndarray, match_px: float = MATCH_PX) -> np.ndarray:
-    """True-positive flag of each ranked peak: within ``match_px`` of a visible corner not yet taken.
-
-    Peaks are taken best first; each takes the nearest free corner in reach.
-    """
+def match_pairs(peaks: np.ndarray, corners: np.ndarray, match_px: float = MATCH_PX) -> list[tuple[int, int]]:
+    """(peak index, corner index) of each true positive: a ranked peak within ``match_px`` of a visible corner
+    not yet taken. Peaks are taken best first; each takes the nearest free corner in reach."""
     peaks = np.asarray(peaks, dtype=np.float64).reshape(-1, 2)
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
-    vis = corners[np.isfinite(corners).all(axis=1)]
+    which = np.flatnonzero(np.isfinite(corners).all(axis=1))
+    vis = corners[which]
     taken = np.zeros(len(vis), dtype=bool)
-    tp = np.zeros(len(peaks), dtype=bool)
+    pairs = []
     for i, p in enumerate(peaks):
         if not len(vis):
             break
@@ -31,8 +30,16 @@ def match_peaks(peaks: np.ndarray, corners: np.ndarray, match_px: float = MATCH_
         d[taken] = np.inf
         j = int(np.argmin(d))
         if d[j] <= match_px:
-            tp[i] = True
+            pairs.append((i, int(which[j])))
             taken[j] = True
+    return pairs
+
+
+def match_peaks(peaks: np.ndarray, corners: np.ndarray, match_px: float = MATCH_PX) -> np.ndarray:
+    """True-positive flag of each ranked peak (see :func:`match_pairs`)."""
+    tp = np.zeros(len(np.asarray(peaks).reshape(-1, 2)), dtype=bool)
+    for i, _ in match_pairs(peaks, corners, match_px):
+        tp[i] = True
     return tp
 
 

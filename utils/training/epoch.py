@@ -10,10 +10,13 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from data.samples.angles import angle_difference_deg
 from data.samples.letterbox import Letterbox
+from data.samples.preprocess import HEIGHT_NORMS, HEIGHT_RANGE_M
+from utils.heatmaps.approach import APPROACH_RADIUS, MIN_HEIGHT_M, approach_angles
 from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD, find_peaks_torch
 from utils.heatmaps.subpixel import refine_peaks
-from utils.metrics.report import MATCH_PX, ImageScore, score_image, summarize
+from utils.metrics.report import MATCH_PX, ImageScore, match_pairs, score_image, summarize
 from utils.runtime import autocast
 
 
@@ -23,11 +26,13 @@ class EvalSettings:
     peak_threshold: float = PEAK_THRESHOLD
     match_px: float = MATCH_PX
     subpixel: bool = True
+    approach: bool = False  # the input's channel 0 is the height above the table: approach directions readable
 
     @classmethod
     def of(cls, cfg) -> EvalSettings:
         """From a run's configuration (``utils.config.Config``): its peak settings and match radius."""
-        return cls(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px, cfg.peaks.subpixel)
+        return cls(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px, cfg.peaks.subpixel,
+                   bool(cfg.data.depth) and cfg.data.depth_norm in HEIGHT_NORMS)
 
 
 def heatmap_loss(outputs: list[torch.Tensor], target: torch.Tensor, stack_loss: str = "all") -> torch.Tensor:
@@ -56,6 +61,25 @@ def peaks_in_image_frame(heatmaps: torch.Tensor, geoms: torch.Tensor, ev: EvalSe
             if ev.subpixel:
                 pk = refine_peaks(host[i].reshape(host.shape[-2:]).numpy(), pk)
             out[i] = (geo[i].to_image(pk), val)
+    return out
+
+
+def approach_errors(x: torch.Tensor, batch: dict, peaks: list, ev: EvalSettings) -> list[float]:
+    """Angle (degrees) between the estimated and the true approach direction of each matched corner whose true
+    one the sidecar gives (NaN where none could be estimated); estimated from the input's height channel about
+    the peak (utils/heatmaps/approach.py)."""
+    out = []
+    height = x[:, 0].float().cpu().numpy()
+    for i, ((pk, _), corners, truth) in enumerate(zip(peaks, batch["corners"], batch["approach"])):
+        truth = truth.numpy()
+        pairs = [(p, c) for p, c in match_pairs(pk, corners.numpy(), ev.match_px) if np.isfinite(truth[c])]
+        if not pairs:
+            continue
+        geo = Letterbox.from_array(batch["geom"][i].tolist())
+        at = geo.to_input(np.asarray(pk, dtype=np.float64).reshape(-1, 2)[[p for p, _ in pairs]])
+        est = approach_angles(height[i], at, APPROACH_RADIUS * geo.scale, MIN_HEIGHT_M / HEIGHT_RANGE_M)
+        # NaN where the cloth around the peak gives no direction: counted, so the median is not of the easy ones
+        out += [angle_difference_deg(e, truth[c]) if np.isfinite(e) else float("nan") for e, (_, c) in zip(est, pairs)]
     return out
 
 
@@ -120,6 +144,7 @@ class EvalResult:
     peaks: list = field(default_factory=list)  # per image: (peaks in crop frame, values)
     heatmaps: list = field(default_factory=list)  # per image: last heatmap (input frame), when kept
     corners: list = field(default_factory=list)  # per image: (K, 2) corners in crop frame, NaN = invisible
+    approach_errors: list = field(default_factory=list)  # degrees, per matched corner with a known approach
 
 
 @torch.no_grad()
@@ -142,6 +167,8 @@ def evaluate(model: torch.nn.Module, loader, device: torch.device, precision: st
         res.peaks += peaks
         res.corners += [c.numpy() for c in batch["corners"]]
         res.scores += [score_image(pk, c.numpy(), ev.match_px) for (pk, _), c in zip(peaks, batch["corners"])]
+        if ev.approach and "approach" in batch:
+            res.approach_errors += approach_errors(x, batch, peaks, ev)
         if keep_heatmaps:
             res.heatmaps += [h[0].numpy() for h in heat]
     res.summary = {"loss": total / count if count else math.nan, "samples": count, **summarize(res.scores)}

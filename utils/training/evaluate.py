@@ -13,7 +13,7 @@ from data.files.errors import DatasetError, UserError
 from data.samples.dataset import CornerDataset
 from utils.builders import data_config, load_for_inference, make_dataset, make_loader
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
-from utils.metrics.calibration import calibration_summary, format_calibration_line
+from utils.metrics.calibration import approach_summary, calibration_summary, format_grasp_line
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line
 from utils.runtime import emulated_bf16_warning, memory_format, pick_device, resolve_precision
@@ -108,8 +108,9 @@ def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> 
         f1 = f1_at(res.peaks, res.corners, cfg.eval.threshold, cfg.eval.f1_px)
         print(format_f1_line(f1, cfg.eval.f1_px))
         calib = calibration_summary(evaluator.calibration, res.peaks, res.corners)
-        print(format_calibration_line(calib))
-        results[split] = {**res.summary, **f1, **calib}
+        approach = approach_summary(res.approach_errors)
+        print(format_grasp_line(approach, calib))
+        results[split] = {**res.summary, **f1, **calib, **approach}
         if cfg.eval.save_imgs:
             n = save_pictures(ds, res, cfg.eval.output_dir, split)
             print(f"wrote {n} pictures to {cfg.eval.output_dir}")

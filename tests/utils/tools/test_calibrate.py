@@ -81,8 +81,9 @@ def test_evaluation_prints_the_calibration_line(calibrated):
     report = [i for i, ln in enumerate(lines) if ln.startswith(" * Recall(%)")]
     assert len(report) == 1
     assert lines[report[0]] == plain[report[0]]  # the report's line does not move
-    line = next(ln for ln in lines if ln.startswith(" * Calibration:"))
-    assert any(ln.startswith(" * Calibration: none") for ln in plain)
+    line = next(ln for ln in lines if " * Calibration:" in ln)
+    assert line.startswith(" * Approach(deg): ") and lines.index(line) == report[0] + 2  # after the F1 line
+    assert any("\t * Calibration: none" in ln for ln in plain)
     # the printed error is the one computed from the split's peaks and the stored calibration
     col = gb.load_column("t", str(out), "cpu", "auto", 4)
     _, y, p = calibrate.peaks_of(col.evaluator, root / "val_dataset", record=read_checkpoint(out)["calibration"])

@@ -1,0 +1,81 @@
+"""The evaluation's approach figure: estimated directions against the generator's, on matched corners."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data.synthetic.generate import GenParams, generate
+from utils.metrics.calibration import approach_summary, format_grasp_line
+from utils.tools import generalization as gb
+
+ROOT = Path(__file__).resolve().parents[3]
+SHIPPED = ROOT / "checkpoints" / "best_ckpt" / "model.pth"
+
+
+@pytest.fixture(scope="module")
+def towels(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("approach")
+    generate(out, GenParams(num=8, seed=4321, engine="procedural", profile="wide", val_fraction=1.0), progress=False)
+    return out / "val_dataset"
+
+
+def _errors(folder: Path) -> list[float]:
+    col = gb.load_column("t", str(SHIPPED), "cpu", "fp32", 4)
+    return col.evaluator.run(col.evaluator.dataset(folder), show_progress=False).approach_errors
+
+
+def test_the_shipped_model_reads_the_approach_of_its_corners(towels):
+    err = _errors(towels)
+    s = approach_summary(err)
+    assert s["approach_matched"] >= 8 and s["approach_estimated"] >= 0.6 * s["approach_matched"]
+    assert s["approach_median_deg"] < 20.0
+
+
+def test_a_flipped_truth_reads_as_flipped(towels, tmp_path):
+    # the same frames with every stored direction turned by 180 degrees: the errors must turn too
+    flipped = tmp_path / "flipped"
+    flipped.mkdir()
+    for f in towels.iterdir():
+        if f.suffix == ".json":
+            side = json.loads(f.read_text())
+            for c in side["corners"]:
+                if c["approach_deg"] is not None:
+                    c["approach_deg"] = c["approach_deg"] + 180.0
+            (flipped / f.name).write_text(json.dumps(side))
+        else:
+            (flipped / f.name).symlink_to(f)
+    a, b = np.array(_errors(towels)), np.array(_errors(flipped))
+    ok = np.isfinite(a)
+    np.testing.assert_allclose(a[ok] + b[ok], 180.0, atol=1e-6)
+
+
+def test_the_line_says_when_there_is_nothing_to_measure():
+    line = format_grasp_line(approach_summary([]), {"ece": float("nan"), "ece_peaks": 0})
+    assert line.startswith(" * Approach(deg): - ") and "\t * Calibration: none" in line
+    line = format_grasp_line(approach_summary([10.0, float("nan"), 30.0, 20.0]), {"ece": 0.0412, "ece_peaks": 99})
+    assert line == (" * Approach(deg): median error 20.0 over 3 of 4 matched corners\t * Calibration: ECE 0.041 "
+                    "over 99 peaks (p within 8 px of a corner)")
+
+
+def test_the_live_detector_gives_the_same_directions(towels):
+    from data.files.images import read_depth
+    from data.files.labels import read_corners_csv
+    from data.files.sidecar import read_approach
+    from data.samples.angles import angle_difference_deg
+    from utils.live.inference import CornerDetector
+
+    det = CornerDetector.from_checkpoint(SHIPPED, precision="fp32")  # full frames in, crop-frame corners out
+    errs = []
+    for csv in sorted(towels.glob("image*.csv")):
+        names, labels = read_corners_csv(csv, shape=None)
+        truth = read_approach(csv, names)
+        for c in det.detect(read_depth(csv.with_suffix(".tif"), crop=None)).corners:
+            d = np.hypot(*(labels - np.array(c.crop_rc)).T)
+            j = int(np.nanargmin(d)) if np.isfinite(d).any() else -1
+            if j >= 0 and d[j] <= 8 and np.isfinite(truth[j]) and c.approach_deg is not None:
+                errs.append(angle_difference_deg(c.approach_deg, truth[j]))
+    assert len(errs) >= 6 and np.median(errs) < 20.0
