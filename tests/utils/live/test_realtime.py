@@ -425,6 +425,23 @@ def test_onnx_heatmap_and_peaks_match_torch(tiny_ckpt, onnx_model):
     assert found > 0
 
 
+def test_onnx_backend_gives_the_same_calibrated_p(tmp_path, tiny_ckpt, onnx_model):
+    from utils.checkpoint import read_checkpoint, save_checkpoint
+    from utils.metrics.calibration import calibration_record
+
+    calibrated = tmp_path / "calibrated.pth"
+    ck = read_checkpoint(tiny_ckpt)
+    save_checkpoint(calibrated, {k: v for k, v in ck.items() if k != "format_version"}
+                    | {"calibration": calibration_record(np.array([3.0, -1.0, 0.5]), -1.0, "test", 10)})
+    frame = np.full(FRAME_SHAPE, 1.0, np.float32)
+    frame[200:300, 250:400] -= 0.05
+    kw = {"threshold": 1e-3, "min_distance": 19.0}
+    a = CornerDetector.from_checkpoint(calibrated, **kw).detect(frame).corners
+    b = CornerDetector.from_checkpoint(calibrated, backend="onnx", onnx_path=onnx_model, **kw).detect(frame).corners
+    assert a and len(a) == len(b) and all(c.p is not None for c in a)
+    assert [c.p for c in b] == pytest.approx([c.p for c in a], abs=1e-3)
+
+
 def test_onnx_backend_refuses_a_mismatched_model(tmp_path, onnx_model):
     other = tiny_checkpoint(tmp_path / "conv.pth", channels="conv")
     with pytest.raises(Exception, match="ONNX input"):
