@@ -295,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
                     path = work / "ckpt" / f"{dom.name}_k{k}_{'replay' if rep else 'plain'}.pth"
                     save_checkpoint(path, {**ckpt, "model_state_dict": state, "adapt": {"domain": dom.name, "k": k,
                                                                                          "replay": rep, **cost}})
+                    print(f"adapt: wrote {_shown(path)}", flush=True)
                     sc = score(path, "after", dom, bench, args.precision)
                     results["runs"].append({"domain": dom.name, "k": k, "replay": rep, "cost": cost, "score": sc})
                     print(f"adapt: {dom.name} K={k} replay={'on' if rep else 'off'}: recall {base['recall']:.1f} -> "
