@@ -405,7 +405,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
             res = det.detect(depth, frame.rgb)
             res.timings["preprocess"] += ta  # averaging prepares the input too: the stages still add up to the total
             log.add(res.timings)
-            rec = detection_record(n, frame.t, res.corners, frames_averaged=used)
+            rec = detection_record(n, frame.t, res.corners, frames_averaged=used, table_normal=res.table_normal)
             res_b = None
             if det_b is not None:
                 res_b = det_b.detect(depth, frame.rgb)

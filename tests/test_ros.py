@@ -32,6 +32,7 @@ from data.files.crop import CROP_SHAPE, FRAME_SHAPE
 from data.files.images import read_raw_array, read_rgb
 from data.synthetic.tiny import write_dataset
 from tests.helpers.checkpoints import tiny_checkpoint
+from utils.live.grasp import grasp_orientation
 from utils.live.ros_node import FrameSlot, info_topic_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -380,7 +381,8 @@ def ros_env(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory) -> Path:
-    return tiny_checkpoint(tmp_path_factory.mktemp("ros_ckpt") / "tiny.pth")
+    # the height above the table as input: corners get approach directions, poses their orientations
+    return tiny_checkpoint(tmp_path_factory.mktemp("ros_ckpt") / "tiny.pth", depth_norm="plane")
 
 
 @pytest.fixture(scope="module")
@@ -594,16 +596,24 @@ def test_node_publishes_the_corners_of_the_folder_run(ros_env, ckpt, frames_dir,
     assert [stamps[p["stamp"]] for p in poses[:6]] == list(range(6))
     for p in poses:  # every published frame, burst included
         assert p["frame_id"] == "camera_rgb_optical_frame"
-        assert all(q == [0.0, 0.0, 0.0, 1.0] for q in p["quat"])
-        assert_matches(p, reference[stamps[p["stamp"]]])
+        ref = reference[stamps[p["stamp"]]]
+        assert_matches(p, ref)
+        # each orientation is the folder run's: x along its approach_xyz, z along its table normal
+        want = [grasp_orientation(c["approach_xyz"], ref["table_normal"]) for c in ref["corners"]
+                if c["xyz_m"] is not None]
+        assert np.allclose(p["quat"], want, atol=2e-3), (p["quat"], want)
+    assert any(q != [0.0, 0.0, 0.0, 1.0] for p in poses for q in p["quat"])  # some corner has an approach
     # the JSON String is the JSON line of realtime.py: same schema, same corners, the stamp as t
     by_t = {round(j["t"], 6): j for j in got["json"]}
     for p in poses:
         j = by_t[round(p["stamp"], 6)]
-        assert set(j) == {"frame", "t", "frames_averaged", "corners"} and j["frames_averaged"] == 1  # no --average
+        assert set(j) == {"frame", "t", "frames_averaged", "table_normal", "corners"} and j["frames_averaged"] == 1
         assert j["corners"] == reference[stamps[p["stamp"]]]["corners"]
-    for m in got["markers"]:  # clear the last frame's markers, then a sphere and a label per grasp point
-        assert m["actions"][0] == 3 and all(t in (2, 9) for t in m["types"][1:])
+    for m in got["markers"]:  # clear the last frame's markers, then a sphere and a label per grasp point, and
+        assert m["actions"][0] == 3 and all(t in (0, 2, 9) for t in m["types"][1:])  # an arrow per approach
+        ref = by_t[round(m["stamp"], 6)]
+        assert m["types"][1:].count(0) == sum(c["approach_xyz"] is not None and c["xyz_m"] is not None
+                                          for c in ref["corners"])
     assert [m["xyz"] for m in got["markers"]] == [p["xyz"] for p in poses]
     assert got["image"] and all(im["encoding"] == "rgb8" and im["shape"] == [CROP_SHAPE[0], 2 * 495 + 4]
                                 and im["bytes"] == im["shape"][0] * im["shape"][1] * 3 for im in got["image"])
@@ -1003,8 +1013,9 @@ def test_rclpy_path_subscribes_decodes_and_publishes(monkeypatch):
     assert len(frames) == 1 and frames[0].t == pytest.approx(101.2) and frames[0].rgb is None
     assert float(frames[0].depth_m[0, 0]) == pytest.approx(1.0) and src.intrinsics == (525.0, 523.0, 318.0, 242.0)
     pub = DetectionPublisher(client, render=lambda det, caption: np.zeros((4, 6, 3), np.uint8))
-    det = types.SimpleNamespace(corners=[Corner(0.9, (10.0, 20.0), (98.0, 92.0), 1.0, (0.1, -0.2, 1.0)),
-                            Corner(0.5, (30.0, 40.0), (118.0, 112.0), None, None)])
+    det = types.SimpleNamespace(table_normal=None,
+                                corners=[Corner(0.9, (10.0, 20.0), (98.0, 92.0), 1.0, (0.1, -0.2, 1.0)),
+                                         Corner(0.5, (30.0, 40.0), (118.0, 112.0), None, None)])
     lat = pub.publish(frames[0], det, {"frame": 0, "t": 101.2, "corners": []}, "caption")
     assert lat == pytest.approx(0.05)  # the node's clock (101.25 s) minus the stamp
     poses = rec["pubs"]["towel_corners/poses"].sent[0]

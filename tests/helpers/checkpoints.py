@@ -11,9 +11,9 @@ from utils.checkpoint import save_checkpoint
 from utils.config import Config
 
 
-def tiny_checkpoint(path: Path, channels: str = "dec", seed: int = 0) -> Path:
+def tiny_checkpoint(path: Path, channels: str = "dec", seed: int = 0, depth_norm: str = "max") -> Path:
     """A features-16, 64-px StackedHourglass saved the way training saves it."""
-    cfg = Config.of(features=16, input_size=64, stacks=1, channels=channels)
+    cfg = Config.of(features=16, input_size=64, stacks=1, channels=channels, depth_norm=depth_norm)
     torch.manual_seed(seed)
     model = model_from_dict(cfg.model_config())
     for s in model.stacks:  # a stronger head than the near-zero init: distinct peaks to compare

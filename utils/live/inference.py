@@ -27,6 +27,7 @@ from data.samples.preprocess import HEIGHT_NORMS, HEIGHT_RANGE_M, PreprocessSpec
 from utils.heatmaps.approach import APPROACH_RADIUS, MIN_HEIGHT_M, approach_angles
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
 from utils.heatmaps.subpixel import refine_peaks
+from utils.live.grasp import approach_vector, table_normal
 from utils.metrics.calibration import probability
 
 # OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
@@ -62,6 +63,7 @@ class Corner:
     xyz_m: tuple[float, float, float] | None
     p: float | None = None  # calibrated probability of a corner within 8 px (None: the checkpoint has no calibration)
     approach_deg: float | None = None  # outward direction in the image (data/samples/angles.py); None: unknown
+    approach_xyz: tuple[float, float, float] | None = None  # the same on the table, unit vector, camera frame
 
     def as_dict(self) -> dict:
         r = _round_to
@@ -70,7 +72,8 @@ class Corner:
                 "depth_m": None if self.depth_m is None else r(self.depth_m, 4),
                 "xyz_m": None if self.xyz_m is None else [r(v, 4) for v in self.xyz_m],
                 "p": None if self.p is None else r(self.p, 3),
-                "approach_deg": None if self.approach_deg is None else r(self.approach_deg, 1)}
+                "approach_deg": None if self.approach_deg is None else r(self.approach_deg, 1),
+                "approach_xyz": None if self.approach_xyz is None else [r(v, 4) for v in self.approach_xyz]}
 
 
 @dataclass
@@ -79,6 +82,7 @@ class Detection:
     heat: torch.Tensor  # (S, S) last-stack heatmap in the input frame, float32
     prepared: Prepared
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    table_normal: tuple[float, float, float] | None = None  # unit, camera frame, into the table (utils/live/grasp.py)
 
     def heat_in_crop(self) -> np.ndarray:
         """The heatmap resized to the cropped frame (for pictures)."""
@@ -143,10 +147,12 @@ def backproject(frame_rc: Sequence[float], z: float, intrinsics: Sequence[float]
     return ((frame_rc[1] - cx) * z / fx, (frame_rc[0] - cy) * z / fy, z)
 
 
-def detection_record(frame: int, t: float, corners: Sequence[Corner], frames_averaged: int = 1) -> dict:
+def detection_record(frame: int, t: float, corners: Sequence[Corner], frames_averaged: int = 1,
+                     table_normal: Sequence[float] | None = None) -> dict:
     """One JSON line of the real-time output (schema in docs/realtime.md). ``frames_averaged`` is there without
     ``--average`` too (1), so that every consumer reads one schema."""
     return {"frame": int(frame), "t": _round_to(t, 6), "frames_averaged": int(frames_averaged),
+            "table_normal": None if table_normal is None else [_round_to(v, 4) for v in table_normal],
             "corners": [c.as_dict() for c in corners]}
 
 
@@ -376,8 +382,10 @@ class CornerDetector:
                 pk = np.clip(pk, *image_box(geom, shape))
         return pk, vals
 
-    def corners_from_peaks(self, pk: np.ndarray, vals: np.ndarray, prep: Prepared) -> list[Corner]:
-        """Crop/frame coordinates, window-median depth and 3-D point of each input-frame peak.
+    def corners_from_peaks(self, pk: np.ndarray, vals: np.ndarray, prep: Prepared
+                           ) -> tuple[list[Corner], tuple[float, float, float] | None]:
+        """Crop/frame coordinates, window-median depth, 3-D point, probability and approach of each input-frame
+        peak, and the frame's table normal (None when no corner has an approach direction).
 
         A peak on the letterbox padding is dropped (it would be a point outside the crop); the others
         are clamped to the crop's pixel range (a peak on the image's outermost input pixel can map up
@@ -391,11 +399,16 @@ class CornerDetector:
         probs = (probability(self.calibration, np.asarray(vals, dtype=np.float64)) if self.calibration is not None
                  else np.full(len(vals), np.nan))
         at = np.asarray(pk, dtype=np.float64).reshape(-1, 2)[keep]
+        normal = None
         if self.spec.depth and self.spec.depth_norm in HEIGHT_NORMS:  # channel 0 is the height above the table
             angles = approach_angles(prep.x[0, 0].float().cpu().numpy(), at, APPROACH_RADIUS * prep.geom.scale,
                                      MIN_HEIGHT_M / HEIGHT_RANGE_M)
+            if np.isfinite(angles).any():
+                normal = table_normal(prep.depth_m, prep.depth01 > MIN_HEIGHT_M / HEIGHT_RANGE_M, self.intrinsics,
+                                      off)
         else:
             angles = np.full(len(at), np.nan)
+
         for rc, v, p, a in zip(prep.geom.to_image(np.asarray(pk).reshape(-1, 2)[keep]), np.asarray(vals)[keep],
                                probs[keep], angles):
             if self.calibration is not None and p < self.min_p:
@@ -406,9 +419,13 @@ class CornerDetector:
             if z is not None:
                 z = _round_to(z, 4)  # rounded first so that xyz_m[2] == depth_m exactly in the output
             xyz = None if z is None else backproject(frame_rc, z, self.intrinsics)
+            a3 = None
+            if np.isfinite(a) and xyz is not None and normal is not None:
+                vec = approach_vector(float(a), frame_rc, xyz, normal, self.intrinsics)
+                a3 = None if vec is None else tuple(float(x) for x in vec)
             out.append(Corner(float(v), crop_rc, frame_rc, z, xyz, None if self.calibration is None else float(p),
-                              float(a) if np.isfinite(a) else None))
-        return out
+                              float(a) if np.isfinite(a) else None, a3))
+        return out, None if normal is None else tuple(float(v) for v in normal)
 
     def detect(self, depth_m: np.ndarray, rgb: np.ndarray | None = None) -> Detection:
         """Run one frame; ``timings`` holds seconds spent in preprocessing, network and peaks."""
@@ -421,9 +438,10 @@ class CornerDetector:
         t2 = time.perf_counter()
         heat = heat.detach().float().reshape(heat.shape[-2:])
         pk, vals = self.peaks(heat, prep.geom, prep.depth_m.shape[:2])
-        corners = self.corners_from_peaks(pk, vals, prep)
+        corners, normal = self.corners_from_peaks(pk, vals, prep)
         t3 = time.perf_counter()
-        return Detection(corners, heat, prep, {"preprocess": t1 - t0, "network": t2 - t1, "peaks": t3 - t2})
+        return Detection(corners, heat, prep, {"preprocess": t1 - t0, "network": t2 - t1, "peaks": t3 - t2},
+                         normal)
 
 
 class LatencyLog:

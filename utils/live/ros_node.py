@@ -29,6 +29,7 @@ import numpy as np
 from data.capture.ros_client import RosClient, connect, stamp_seconds
 from data.files.images import depth_to_metres
 from utils.live.frames import CAMERA_TIMEOUT, MAX_DT, Frame, Source
+from utils.live.grasp import grasp_orientation
 from utils.live.inference import Detection, percentile_ms
 
 # what openni2_launch publishes for an Xtion (`roslaunch openni2_launch openni2.launch depth_registration:=true`)
@@ -39,6 +40,7 @@ OUT_TOPICS = {"poses": "towel_corners/poses", "json": "towel_corners/json", "mar
               "image": "towel_corners/image"}  # relative: inside the node's namespace
 RANK_COLOURS = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (1.0, 1.0, 0.0), (0.0, 0.4, 1.0))  # red, green, yellow, blue
 SPHERE_M = 0.03
+ARROW_M = 0.08  # length of the approach arrow
 MARKER_LIFETIME_S = 1.0
 WAKE_S = 0.1  # longest wait without looking at the stop flag and the camera timeout
 DEPTH_QUEUE = 30  # messages the client library may hold before our callback (about 1 s of a 30 Hz camera)
@@ -225,12 +227,13 @@ class DetectionPublisher:
                 continue  # no depth reading around the corner: no 3-D grasp point (the JSON has its pixels)
             p = g.Pose()
             p.position.x, p.position.y, p.position.z = (float(v) for v in c.xyz_m)
-            p.orientation.w = 1.0  # the camera's orientation (optical frame: x right, y down, z forward)
+            q = grasp_orientation(c.approach_xyz, det.table_normal)
+            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = q
             msg.poses.append(p)
         return msg
 
     def markers(self, header: Any, det: Detection) -> Any:
-        v = self.client.visualization_msgs
+        v, g = self.client.visualization_msgs, self.client.geometry_msgs
         M = v.Marker
         out = v.MarkerArray()
         clear = M()
@@ -254,6 +257,19 @@ class DetectionPublisher:
                     mk.pose.position.y -= 1.5 * SPHERE_M
                     mk.scale.z = SPHERE_M
                     mk.text = f"{rank + 1}: {c.score:.2f}"
+                out.markers.append(mk)
+            if c.approach_xyz is not None:  # the gripper's way in: an arrow from outside onto the corner
+                mk = M()
+                mk.header, mk.ns, mk.action, mk.lifetime = header, "towel_corners", M.ADD, life
+                mk.type, mk.id = M.ARROW, 1000 + rank
+                tail, head = g.Point(), g.Point()
+                start = [x + ARROW_M * d for x, d in zip(c.xyz_m, c.approach_xyz)]
+                tail.x, tail.y, tail.z = (float(v) for v in start)
+                head.x, head.y, head.z = (float(v) for v in c.xyz_m)
+                mk.points = [tail, head]
+                mk.pose.orientation.w = 1.0
+                mk.scale.x, mk.scale.y, mk.scale.z = SPHERE_M / 3, SPHERE_M / 1.5, SPHERE_M
+                mk.color.r, mk.color.g, mk.color.b, mk.color.a = (*colour, 1.0)
                 out.markers.append(mk)
         return out
 

@@ -210,7 +210,7 @@ def test_realtime_average_runs_the_detector_on_the_median(tiny_ckpt, still_then_
     assert rc == 0, err
     lines = [json.loads(x) for x in out.splitlines()]
     assert [x["frames_averaged"] for x in lines] == [1, 2, 3, 4, 4, 1]  # the 6th frame moved
-    assert list(lines[0]) == ["frame", "t", "frames_averaged", "corners"]
+    assert list(lines[0]) == ["frame", "t", "frames_averaged", "table_normal", "corners"]
     assert err[-1].endswith("; median of up to 4 frames, 1 restart"), err[-1]
     # the detector saw the median of the window, not the newest frame
     assert np.array_equal(seen[0], frames[0])

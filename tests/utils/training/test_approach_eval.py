@@ -73,7 +73,11 @@ def test_the_live_detector_gives_the_same_directions(towels):
     for csv in sorted(towels.glob("image*.csv")):
         names, labels = read_corners_csv(csv, shape=None)
         truth = read_approach(csv, names)
-        for c in det.detect(read_depth(csv.with_suffix(".tif"), crop=None)).corners:
+        res = det.detect(read_depth(csv.with_suffix(".tif"), crop=None))
+        for c in res.corners:
+            if c.approach_xyz is not None:  # on the table: orthogonal to its normal, a unit vector
+                assert abs(np.dot(c.approach_xyz, res.table_normal)) < 1e-6
+                assert np.linalg.norm(c.approach_xyz) == pytest.approx(1.0, abs=1e-6)
             d = np.hypot(*(labels - np.array(c.crop_rc)).T)
             j = int(np.nanargmin(d)) if np.isfinite(d).any() else -1
             if j >= 0 and d[j] <= 8 and np.isfinite(truth[j]) and c.approach_deg is not None:
