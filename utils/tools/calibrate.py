@@ -155,19 +155,21 @@ def main(argv: list[str] | None = None) -> int:
         results = Path(args.results)
         results.mkdir(parents=True, exist_ok=True)
         bins = cal.reliability(pp, yy)
-        draw_reliability(bins, results / "reliability.png", f"benchmark rows ({len(yy)} peaks), ECE "
-                                                              f"{cal.expected_calibration_error(pp, yy):.3f}")
+        pooled = cal.expected_calibration_error(pp, yy)
+        draw_reliability(bins, results / "reliability.png", f"benchmark rows ({len(yy)} peaks), ECE {pooled:.3f}")
         report = {"command": "python -m utils.tools.calibrate " + " ".join(argv if argv is not None else sys.argv[1:]),
-                  "calibration": record, "benchmark": rows, "default_split": default, "reliability": bins}
+                  "calibration": record, "benchmark": rows, "default_split": default, "reliability": bins,
+                  "benchmark_pooled_ece": pooled}
         atomic_write_bytes(results / "calibration.json", (json.dumps(report, indent=1) + "\n").encode())
         lines = ["| benchmark row | peaks | ECE (calibrated p) | ECE (raw peak value as p) |", "|---|---|---|---|"]
         lines += [f"| {r['row']} | {r['peaks']} | {r['ece']:.3f} | {r['ece_raw_value']:.3f} |" for r in rows]
         md = (f"# Peak calibration\n\n`{report['command']}`\n\nFitted on {record['peaks']} peaks of "
-              f"{record['fitted_on']}; weights {dict(zip(cal.FEATURES, [round(v, 3) for v in w]))}, intercept "
+              f"{record['fitted_on']}; weights {', '.join(f'{n} {v:.3f}' for n, v in zip(cal.FEATURES, w))}, intercept "
               f"{b:.3f}. Measured on "
               f"{args.bench_num} frames per benchmark row (not fitted on)"
               + (f" and the default split ({default['peaks']} peaks, ECE {default['ece']:.3f})" if default else "")
-              + ".\n\n" + "\n".join(lines) + "\n\n![reliability](reliability.png)\n")
+              + f". Over all the rows' {len(yy)} peaks together: ECE {pooled:.3f}.\n\n" + "\n".join(lines)
+              + "\n\n![reliability](reliability.png)\n")
         atomic_write_bytes(results / "calibration.md", md.encode())
         print(f"wrote {results / 'calibration.md'}")
     except (UserError, DatasetError, CheckpointError, OSError, ValueError) as e:
