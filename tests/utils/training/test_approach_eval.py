@@ -83,3 +83,17 @@ def test_the_live_detector_gives_the_same_directions(towels):
             if j >= 0 and d[j] <= 8 and np.isfinite(truth[j]) and c.approach_deg is not None:
                 errs.append(angle_difference_deg(c.approach_deg, truth[j]))
     assert len(errs) >= 6 and np.median(errs) < 20.0
+
+
+def test_the_approach_tool_writes_rows_and_the_default_split(towels, tmp_path):
+    from utils.tools import approach
+
+    data = towels.parent
+    out = tmp_path / "out"
+    assert approach.main(["--rows", "clutter=on", "--num", "2", "--cache", str(tmp_path / "rows"), "--data_dir",
+                          str(data), "--out", str(out)]) == 0
+    res = json.loads((out / "approach.json").read_text())
+    assert [r["row"] for r in res["rows"]] == ["clutter=on"] and res["default_split"]["images"] == 8
+    direct = approach_summary(_errors(towels))
+    assert res["default_split"]["approach_median_deg"] == pytest.approx(direct["approach_median_deg"], nan_ok=True)
+    assert "| clutter=on | 2 |" in (out / "approach.md").read_text()

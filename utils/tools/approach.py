@@ -1,0 +1,91 @@
+"""How well the approach directions read: the median angle error per benchmark row and on the default split.
+
+``python -m utils.tools.approach [--ckpt CKPT] [--num 30] [--cache DIR] [--out results/approach]``
+
+Each benchmark row is generated (or reused from ``--cache``) with its benchmark seed; its sidecars give every
+corner's true outward bisector (data/synthetic/approach.py). The checkpoint is evaluated as ``main.py --train
+False`` does, and the approach estimated at each matched peak (utils/heatmaps/approach.py) is compared with the
+truth. Writes ``OUT/approach.md`` and ``OUT/approach.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from data.files.atomic import atomic_write_bytes
+from data.files.errors import DatasetError, UserError
+from utils.checkpoint import CheckpointError
+from utils.metrics.calibration import approach_summary
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CACHE = ROOT / ".cache" / "adapt" / "bench"  # the rows utils.tools.adapt and calibrate use
+DEFAULT_OUT = ROOT / "results" / "approach"
+
+
+def row_figures(evaluator, folder: Path, names: list[str] | None) -> dict:
+    ds = evaluator.dataset(folder)
+    if names is not None:
+        keep = set(names)
+        ds.files = [f for f in ds.files if f.name in keep]
+    res = evaluator.run(ds, show_progress=False)
+    return {**approach_summary(res.approach_errors), "recall": res.summary["recall"], "images": len(ds)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from utils.tools import generalization as gb
+
+    ap = argparse.ArgumentParser(prog="python -m utils.tools.approach", description=__doc__.split("\n")[0])
+    ap.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "best_ckpt" / "model.pth"))
+    ap.add_argument("--num", type=int, default=30, help="frames per benchmark row")
+    ap.add_argument("--rows", default="", help="benchmark row keys, comma-separated (default: all)")
+    ap.add_argument("--cache", default=str(DEFAULT_CACHE), help="folder of the generated rows")
+    ap.add_argument("--data_dir", default=str(ROOT / "data"), help="default dataset: its val split too")
+    ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
+    ap.add_argument("--out", default=str(DEFAULT_OUT))
+    args = ap.parse_args(argv)
+    try:
+        keys = [k.strip() for k in args.rows.split(",") if k.strip()]
+        if unknown := [k for k in keys if k not in gb.ROW_BY_KEY]:
+            raise UserError(f"--rows {','.join(unknown)}: no such benchmark row")
+        col = gb.load_column("approach", args.ckpt, "cpu", args.precision, 4)
+        rows = []
+        for row in [gb.ROW_BY_KEY[k] for k in keys] if keys else gb.ROWS:
+            folder, _ = gb.ensure_row(row, args.num, Path(args.cache), workers=1)
+            fig = row_figures(col.evaluator, folder / "val_dataset", gb.row_selection(row, folder)[0])
+            rows.append({"row": row.key, **fig})
+            print(f"approach: {row.key}: median error {fig['approach_median_deg']:.1f} deg over "
+                  f"{fig['approach_estimated']} of {fig['approach_matched']} matched corners", flush=True)
+        default = None
+        if (Path(args.data_dir) / "val_dataset").is_dir():
+            default = row_figures(col.evaluator, Path(args.data_dir) / "val_dataset", None)
+        med = sorted(r["approach_median_deg"] for r in rows if math.isfinite(r["approach_median_deg"]))
+        median_row = (med[(len(med) - 1) // 2] + med[len(med) // 2]) / 2 if med else float("nan")
+        worst = max(rows, key=lambda r: r["approach_median_deg"] if math.isfinite(r["approach_median_deg"]) else -1)
+        res = {"command": "python -m utils.tools.approach " + " ".join(argv if argv is not None else sys.argv[1:]),
+               "rows": rows, "median_row_deg": median_row, "worst_row": worst["row"],
+               "worst_row_deg": worst["approach_median_deg"], "default_split": default}
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / "approach.json", (json.dumps(res, indent=1) + "\n").encode())
+        lines = ["| row | frames | matched corners | with an estimate | median error (deg) |", "|---|---|---|---|---|"]
+        lines += [f"| {r['row']} | {r['images']} | {r['approach_matched']} | {r['approach_estimated']} | "
+                  f"{r['approach_median_deg']:.1f} |" for r in rows]
+        d = (f" On the default split: {default['approach_median_deg']:.1f} deg over {default['approach_estimated']} of "
+             f"{default['approach_matched']} matched corners." if default else "")
+        md = (f"# Approach directions\n\n`{res['command']}`\n\nMedian over the rows of each row's median error: "
+              f"{median_row:.1f} deg; worst row {worst['row']} ({worst['approach_median_deg']:.1f} deg).{d}\n\n"
+              + "\n".join(lines) + "\n")
+        atomic_write_bytes(out / "approach.md", md.encode())
+        print(f"wrote {out / 'approach.md'}")
+    except (UserError, DatasetError, CheckpointError, OSError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
