@@ -74,8 +74,16 @@ def main(argv: list[str] | None = None) -> int:
         lines = ["| row | frames | matched corners | with an estimate | median error (deg) |", "|---|---|---|---|---|"]
         lines += [f"| {r['row']} | {r['images']} | {r['approach_matched']} | {r['approach_estimated']} | "
                   f"{r['approach_median_deg']:.1f} |" for r in rows]
-        d = (f" On the default split: {default['approach_median_deg']:.1f} deg over {default['approach_estimated']} of "
-             f"{default['approach_matched']} matched corners." if default else "")
+        if default and default["approach_matched"]:
+            d = (f" On the default split: {default['approach_median_deg']:.1f} deg over "
+                 f"{default['approach_estimated']} of {default['approach_matched']} matched corners.")
+        elif default:
+            shown = Path(args.data_dir).resolve()
+            shown = shown.relative_to(ROOT) if shown.is_relative_to(ROOT) else shown
+            d = (f" The default split ({shown}) has no sidecars to compare with: a dataset generated before "
+                 f"they existed (bash data/get_dataset.sh --force makes them).")
+        else:
+            d = ""
         md = (f"# Approach directions\n\n`{res['command']}`\n\nMedian over the rows of each row's median error: "
               f"{median_row:.1f} deg; worst row {worst['row']} ({worst['approach_median_deg']:.1f} deg).{d}\n\n"
               + "\n".join(lines) + "\n")
