@@ -28,7 +28,9 @@ def read_approach(csv_path: Path, names: list[str]) -> np.ndarray:
         raise DatasetError(f"{side}: not a readable sidecar ({e})") from e
     index = {n: i for i, n in enumerate(names)}
     for entry in data.get("corners", []) if isinstance(data, dict) else []:
-        a = entry.get("approach_deg") if isinstance(entry, dict) else None
-        if entry.get("name") in index and isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a):
+        if not isinstance(entry, dict) or entry.get("name") not in index:
+            continue
+        a = entry.get("approach_deg")
+        if isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a):
             out[index[entry["name"]]] = float(a)
     return out

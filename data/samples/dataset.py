@@ -181,10 +181,15 @@ class CornerDataset(Dataset):
 
     def _read_files(self, f: SampleFiles) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
         """The sample's cropped depth (metres; None in RGB mode), RGB (RGB mode only) and corners."""
+        depth, rgb, corners, _ = self._read_named(f)
+        return depth, rgb, corners
+
+    def _read_named(self, f: SampleFiles) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, list[str]]:
+        """:meth:`_read_files` and the corners' names (the label file's rows)."""
         depth = read_depth(f.depth, self.cfg.crop) if self.cfg.depth else None
         rgb = None if self.cfg.depth else read_rgb(f.rgb, self.cfg.crop)
-        _, corners = read_corners_csv(f.csv, shape=(depth if depth is not None else rgb).shape[:2])
-        return depth, rgb, corners
+        names, corners = read_corners_csv(f.csv, shape=(depth if depth is not None else rgb).shape[:2])
+        return depth, rgb, corners, names
 
     def _load_files(self, f: SampleFiles) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         depth, rgb, corners = self._read_files(f)
@@ -197,7 +202,8 @@ class CornerDataset(Dataset):
 
     def __getitem__(self, idx: int) -> dict:
         cfg = self.cfg
-        depth, rgb, corners = self._read_files(self.files[idx])
+        f = self.files[idx]
+        depth, rgb, corners, names = self._read_named(f)
         aug = None
         if cfg.augment:
             rng = np.random.default_rng([cfg.seed, self.epoch, idx])
@@ -209,11 +215,7 @@ class CornerDataset(Dataset):
         geom, corners = p.geom, p.corners
         target = gaussian_heatmap(geom.to_input(corners), (geom.size, geom.size), cfg.sigma * geom.scale)
         # the corners' approach directions (sidecar): crop and letterbox keep angles, augmentation would not
-        approach = np.full(len(corners), np.nan)
-        f = self.files[idx]
-        if not cfg.augment and f.csv.with_suffix(".json").is_file():
-            names, _ = read_corners_csv(f.csv, shape=None)
-            approach = read_approach(f.csv, names)
+        approach = read_approach(f.csv, names) if not cfg.augment else np.full(len(corners), np.nan)
         return {
             "image": p.x,
             "target": torch.from_numpy(target)[None],

@@ -34,6 +34,7 @@ from data.files.atomic import atomic_write_bytes
 from data.files.errors import DatasetError, UserError
 from data.synthetic.seeds import adapt_seed
 from utils.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from utils.tools.campaign import shown
 from utils.tools.generalization import Row
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -276,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         replay = replay_set(work, args.replay_num) if args.replay != "off" else None
         bench = bench_sets(work, args.bench_num, keys)
         results = {"command": "python -m utils.tools.adapt " + " ".join(argv if argv is not None else sys.argv[1:]),
-                   "settings": {"ckpt": _shown(args.ckpt), "steps": args.steps, "lr": args.lr,
+                   "settings": {"ckpt": shown(args.ckpt), "steps": args.steps, "lr": args.lr,
                                 "replay_num": args.replay_num, "bench_num": args.bench_num, "machine": machine()},
                    "domains": [], "base": {}, "runs": []}
         for dom in domains:
@@ -295,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
                     path = work / "ckpt" / f"{dom.name}_k{k}_{'replay' if rep else 'plain'}.pth"
                     save_checkpoint(path, {**ckpt, "model_state_dict": state, "adapt": {"domain": dom.name, "k": k,
                                                                                          "replay": rep, **cost}})
-                    print(f"adapt: wrote {_shown(path)}", flush=True)
+                    print(f"adapt: wrote {shown(path)}", flush=True)
                     sc = score(path, "after", dom, bench, args.precision)
                     results["runs"].append({"domain": dom.name, "k": k, "replay": rep, "cost": cost, "score": sc})
                     print(f"adapt: {dom.name} K={k} replay={'on' if rep else 'off'}: recall {base['recall']:.1f} -> "
@@ -304,16 +305,11 @@ def main(argv: list[str] | None = None) -> int:
                           f"({cost['minutes']:.1f} min, {cost['threads']} threads)", flush=True)
                     write_results(out, results)  # a cut-off run keeps what it measured
         write_results(out, results)
-        print(f"wrote {_shown(out / 'adaptation.md')}")
+        print(f"wrote {shown(out / 'adaptation.md')}")
     except (UserError, DatasetError, CheckpointError, OSError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     return 0
-
-
-def _shown(path) -> str:
-    p = Path(path).resolve()
-    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
 
 
 if __name__ == "__main__":

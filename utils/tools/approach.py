@@ -20,6 +20,7 @@ from data.files.atomic import atomic_write_bytes
 from data.files.errors import DatasetError, UserError
 from utils.checkpoint import CheckpointError
 from utils.metrics.calibration import approach_summary
+from utils.tools.campaign import shown
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CACHE = ROOT / ".cache" / "adapt" / "bench"  # the rows utils.tools.adapt and calibrate use
@@ -27,12 +28,10 @@ DEFAULT_OUT = ROOT / "results" / "approach"
 
 
 def row_figures(evaluator, folder: Path, names: list[str] | None) -> dict:
-    ds = evaluator.dataset(folder)
-    if names is not None:
-        keep = set(names)
-        ds.files = [f for f in ds.files if f.name in keep]
-    res = evaluator.run(ds, show_progress=False)
-    return {**approach_summary(res.approach_errors), "recall": res.summary["recall"], "images": len(ds)}
+    from utils.tools.generalization import run_folder
+
+    res = run_folder(evaluator, folder, names)
+    return {**approach_summary(res.approach_errors), "recall": res.summary["recall"], "images": res.summary["images"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,10 +77,8 @@ def main(argv: list[str] | None = None) -> int:
             d = (f" On the default split: {default['approach_median_deg']:.1f} deg over "
                  f"{default['approach_estimated']} of {default['approach_matched']} matched corners.")
         elif default:
-            shown = Path(args.data_dir).resolve()
-            shown = shown.relative_to(ROOT) if shown.is_relative_to(ROOT) else shown
-            d = (f" The default split ({shown}) has no sidecars to compare with: a dataset generated before "
-                 f"they existed (bash data/get_dataset.sh --force makes them).")
+            d = (f" The default split ({shown(args.data_dir)}) has no sidecars to compare with: a dataset generated "
+                 f"before they existed (bash data/get_dataset.sh --force makes them).")
         else:
             d = ""
         md = (f"# Approach directions\n\n`{res['command']}`\n\nMedian over the rows of each row's median error: "

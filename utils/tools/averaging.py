@@ -24,6 +24,7 @@ import numpy as np
 from data.files.atomic import atomic_write_bytes
 from data.files.errors import DatasetError, UserError
 from utils.checkpoint import CheckpointError
+from utils.tools.campaign import shown
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CKPT = ROOT / "checkpoints" / "best_ckpt" / "model.pth"
@@ -115,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         col = gb.load_column("averaging", args.ckpt, "cpu", args.precision, 4)
         work = Path(args.work)
         res = {"command": "python -m utils.tools.averaging " + " ".join(argv if argv is not None else sys.argv[1:]),
-               "ckpt": _shown(args.ckpt), "num": args.num, "machine": f"{machine()}, {cpu_flags()}", "rows": []}
+               "ckpt": shown(args.ckpt), "num": args.num, "machine": f"{machine()}, {cpu_flags()}", "rows": []}
         for key in keys:
             row = gb.ROW_BY_KEY[key]
             folder, _ = gb.ensure_row(row, args.num, work / "frames", workers=args.workers, frames=max(ns))
@@ -130,16 +131,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"({r['images']} images)", flush=True)
             res["rows"].append({"key": key, "title": row.title, "scores": scores})
             write_results(Path(args.out), res)
-        print(f"wrote {_shown(Path(args.out) / 'averaging.md')}")
+        print(f"wrote {shown(Path(args.out) / 'averaging.md')}")
     except (UserError, DatasetError, CheckpointError, OSError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     return 0
-
-
-def _shown(path) -> str:
-    p = Path(path).resolve()
-    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
 
 
 if __name__ == "__main__":

@@ -33,11 +33,9 @@ DEFAULT_TUNING = ROOT / ".cache" / "tuning"
 def peaks_of(evaluator, folder: Path, names: list[str] | None = None, record: dict | None = None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Features, labels (near a visible corner) and, with ``record``, probabilities of every ranked peak."""
-    ds = evaluator.dataset(folder)
-    if names is not None:
-        keep = set(names)
-        ds.files = [f for f in ds.files if f.name in keep]
-    res = evaluator.run(ds, show_progress=False)
+    from utils.tools.generalization import run_folder
+
+    res = run_folder(evaluator, folder, names)
     xs, ys, ps = [], [], []
     for (pk, vals), corners in zip(res.peaks, res.corners):
         vals = np.asarray(vals, dtype=np.float64)

@@ -375,18 +375,23 @@ def load_column(label: str, path: str, device: str, precision: str, batch_size: 
     return col
 
 
-def evaluate_folder(col: Column, folder: Path, max_samples: int = 0, names: list[str] | None = None) -> dict:
-    """The report's metrics of one checkpoint on one folder, as ``main.py --train False`` computes them.
-
-    ``names``: only these samples (stems); ``max_samples``: only the first so many."""
-    ev = col.evaluator
-    ds = ev.dataset(folder)
+def run_folder(evaluator, folder: Path, names: list[str] | None = None, max_samples: int = 0, desc: str = "eval"):
+    """An evaluator's pass over one folder (its ``EvalResult``): ``names`` only these samples (stems),
+    ``max_samples`` only the first so many."""
+    ds = evaluator.dataset(folder)
     if names is not None:
         keep = set(names)
         ds.files = [f for f in ds.files if f.name in keep]
     if max_samples:
         ds.files = ds.files[:max_samples]
-    res = ev.run(ds, show_progress=False, desc=col.label)
+    return evaluator.run(ds, show_progress=False, desc=desc)
+
+
+def evaluate_folder(col: Column, folder: Path, max_samples: int = 0, names: list[str] | None = None) -> dict:
+    """The report's metrics of one checkpoint on one folder, as ``main.py --train False`` computes them.
+
+    ``names``: only these samples (stems); ``max_samples``: only the first so many."""
+    res = run_folder(col.evaluator, folder, names, max_samples, col.label)
     s = res.summary
     corners = int(sum(np.isfinite(np.asarray(c, float)).all(axis=1).sum() for c in res.corners))
     out = {"recall": s["recall"], "images": s["images"], "corners": corners, "loss": s["loss"],
