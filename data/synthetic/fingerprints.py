@@ -26,10 +26,11 @@ KNOWN: dict[str, list[tuple[str, str]]] = {
         ("4acfd3ae0cab", "AMD EPYC with AVX-512 and native bf16"),
         ("961495ba71d3", "Intel Xeon with AMX"),
     ],
-    # 1.2 (CPU-independent physics input, projections and blur): expected the same on every x86 CPU; measured so far
-    # on one kind of machine
+    # 1.2 (CPU-independent physics input, projections and blur): the same bytes on every x86 CPU measured, so one
+    # entry names them all (an AMX Xeon not yet measured with 1.2)
     "1.2": [
-        ("95b27991d0ba7ee9d08a17ddd2c9c1579a5c290ba1b1f9af92cfd4432d930e0b", "AMD EPYC, AVX2 only"),
+        ("95b27991d0ba7ee9d08a17ddd2c9c1579a5c290ba1b1f9af92cfd4432d930e0b",
+         "AMD EPYC, AVX2 only; AMD EPYC with AVX-512 and native bf16"),
     ],
 }
 

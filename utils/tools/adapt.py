@@ -101,11 +101,12 @@ def bench_sets(work: Path, num: int, keys: list[str] | None = None) -> list[tupl
 
 
 # --- scoring ----------------------------------------------------------------------------------------------------
-def score(ckpt: Path, label: str, domain: Domain, bench, precision: str) -> dict:
-    """Recall and 1-precision on the domain's test frames, and the benchmark's median over its rows."""
+def score(ckpt: Path, label: str, domain: Domain, bench, precision: str, input_size: int = 0) -> dict:
+    """Recall and 1-precision on the domain's test frames, and the benchmark's median over its rows;
+    ``input_size`` > 0 reads the checkpoint at that network input instead of its own."""
     from utils.tools import generalization as gb
 
-    col = gb.load_column(label, str(ckpt), "cpu", precision, BATCH)
+    col = gb.load_column(label, str(ckpt), "cpu", precision, BATCH, input_size=input_size)
     res = gb.evaluate_folder(col, domain.test)
     rows = []
     for row, folder, names in bench:
@@ -159,9 +160,19 @@ def batch_items(own: Cycle, wide: Cycle | None, batch: int = BATCH) -> list[dict
     return own.take(batch - n_replay) + (wide.take(n_replay) if wide is not None else [])
 
 
+def at_input(ckpt: dict, input_size: int) -> dict:
+    """The checkpoint with its preprocessing at network input ``input_size`` (0: unchanged). The hourglass is
+    fully convolutional, so the same weights run at any multiple of 64; a larger input shows a small towel (a far
+    camera, a wide-angle lens) at the apparent size it was trained on."""
+    if not input_size or input_size == ckpt["data_config"].get("input_size"):
+        return ckpt
+    return {**ckpt, "data_config": {**ckpt["data_config"], "input_size": int(input_size)}}
+
+
 def finetune(ckpt: dict, domain: Domain, k: int, replay: Path | None, steps: int, lr: float, precision: str,
              seed: int = 0) -> tuple[dict, dict]:
-    """The fine-tuned weights and what the run cost (steps, samples, minutes, threads)."""
+    """The fine-tuned weights and what the run cost (steps, samples, minutes, threads); the frames are read with
+    ``ckpt``'s data_config (see :func:`at_input`)."""
     from data.samples.dataset import collate
     from utils.builders import model_from_dict
     from utils.runtime import resolve_precision
@@ -196,12 +207,14 @@ def _f(v, digits: int = 1) -> str:
 
 
 def table(results: dict) -> str:
-    lines = ["| domain | K | replay | steps | minutes (threads) | recall before -> after | 1-precision before -> after "
-             "| benchmark median recall before -> after |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| domain | K | replay | input | steps | minutes (threads) | recall before -> after "
+             "| 1-precision before -> after | benchmark median recall before -> after |",
+             "|---|---|---|---|---|---|---|---|---|"]
     base = results["base"]
     for r in results["runs"]:
         b = base[r["domain"]]
-        lines.append(f"| {r['domain']} | {r['k']} | {'yes' if r['replay'] else 'no'} | {r['cost']['steps']} | "
+        lines.append(f"| {r['domain']} | {r['k']} | {'yes' if r['replay'] else 'no'} | "
+                     f"{r.get('input_size', results['settings'].get('trained_input', '-'))} | {r['cost']['steps']} | "
                      f"{_f(r['cost']['minutes'])} ({r['cost']['threads']}) | {_f(b['recall'])} -> "
                      f"{_f(r['score']['recall'])} | {_f(b['precision1'])} -> {_f(r['score']['precision1'])} | "
                      f"{_f(b['bench_median_recall'])} -> {_f(r['score']['bench_median_recall'])} |")
@@ -212,13 +225,25 @@ def write_results(out: Path, results: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "adaptation.json", (json.dumps(results, indent=1) + "\n").encode())
     s = results["settings"]
-    doms = "\n".join(f"- **{d['name']}**: {d['title']}; {d['test_images']} test frames" for d in results["domains"])
+    resized = results.get("base_at_input") or {}
+
+    def line(d: dict) -> str:
+        out = f"- **{d['name']}**: {d['title']}; {d['test_images']} test frames"
+        if d["name"] in resized:
+            r = resized[d["name"]]
+            out += (f"; the model before fine-tuning read at input {s['input_size']}: recall {_f(r['recall'])}, "
+                    f"1-precision {_f(r['precision1'])}, benchmark median {_f(r['bench_median_recall'])}")
+        return out
+
+    doms = "\n".join(line(d) for d in results["domains"])
     md = (f"# Few-shot adaptation\n\n`{results['command']}`\n\n"
           f"Fine-tuned from `{s['ckpt']}` on K frames of each domain: {s['steps']} steps of batch {BATCH}, lr "
           f"{s['lr']:g} (warm-up {WARMUP} steps), the recipe's augmentations; with replay half of each batch is "
           f"drawn from {s['replay_num']} wide-profile frames. Scored on the domain's test frames and on the "
           f"{len(results['base'][results['domains'][0]['name']]['bench_rows'])} benchmark rows ({s['bench_num']} "
-          f"frames each; the median over the rows). Machine: {s['machine']}.\n\n{doms}\n\n{table(results)}\n")
+          f"frames each; the median over the rows). Before: the model at its own input "
+          f"({s.get('trained_input', '-')}); after: at the input column (the fine-tune's, stored in its checkpoint). "
+          f"Machine: {s['machine']}.\n\n{doms}\n\n{table(results)}\n")
     atomic_write_bytes(out / "adaptation.md", md.encode())
 
 
@@ -247,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bench_num", type=int, default=30, help="frames per benchmark row")
     ap.add_argument("--bench_rows", default="", help="benchmark row keys scored, comma-separated (default: every "
                                                      "row; the median is over these)")
+    ap.add_argument("--input_size", type=int, default=0,
+                    help="fine-tune (and store in the adapted checkpoint) this network input, a multiple of 64 (0: the "
+                         "checkpoint's); the model before fine-tuning is also scored at it")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: every core)")
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
     ap.add_argument("--work", default=str(DEFAULT_WORK), help="generated frames and fine-tuned checkpoints")
@@ -261,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"--k {args.k}: positive frame counts, e.g. 10,30,100")
         if args.steps < 1:
             raise UserError(f"--steps {args.steps}: at least 1")
+        if args.input_size < 0 or args.input_size % 64:
+            raise UserError(f"--input_size {args.input_size}: a positive multiple of 64 (the hourglass pools the "
+                            f"input 64 times), or 0 for the checkpoint's")
         if args.threads:
             torch.set_num_threads(args.threads)
         work, out = Path(args.work), Path(args.out)
@@ -268,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
         for key in ("model_state_dict", "model_config", "data_config"):
             if key not in ckpt:
                 raise CheckpointError(f"{args.ckpt}: no {key}; adaptation starts from a trained model")
+        trained_input = int(ckpt["data_config"].get("input_size", 0) or 0)
+        tuned = at_input(ckpt, args.input_size)
+        size = int(tuned["data_config"].get("input_size", 0) or 0)
         keys = [k.strip() for k in args.bench_rows.split(",") if k.strip()]
         if unknown := [k for k in keys if k not in gb.ROW_BY_KEY]:  # before minutes of generation, not after
             raise UserError(f"--bench_rows {','.join(unknown)}: no such benchmark row (there are "
@@ -278,27 +312,35 @@ def main(argv: list[str] | None = None) -> int:
         bench = bench_sets(work, args.bench_num, keys)
         results = {"command": "python -m utils.tools.adapt " + " ".join(argv if argv is not None else sys.argv[1:]),
                    "settings": {"ckpt": shown(args.ckpt), "steps": args.steps, "lr": args.lr,
-                                "replay_num": args.replay_num, "bench_num": args.bench_num, "machine": machine()},
-                   "domains": [], "base": {}, "runs": []}
+                                "replay_num": args.replay_num, "bench_num": args.bench_num, "machine": machine(),
+                                "trained_input": trained_input, "input_size": size},
+                   "domains": [], "base": {}, "base_at_input": {}, "runs": []}
         for dom in domains:
             base = score(Path(args.ckpt), "before", dom, bench, args.precision)
             results["base"][dom.name] = base
             results["domains"].append({"name": dom.name, "title": dom.title, "test_images": base["images"]})
             print(f"adapt: {dom.name} before: recall {base['recall']:.1f} 1-precision {base['precision1']:.1f}, "
                   f"benchmark median {base['bench_median_recall']:.1f}", flush=True)
+            if size != trained_input:
+                r = score(Path(args.ckpt), f"before@{size}", dom, bench, args.precision, input_size=size)
+                results["base_at_input"][dom.name] = r
+                print(f"adapt: {dom.name} before, read at input {size}: recall {r['recall']:.1f} 1-precision "
+                      f"{r['precision1']:.1f}, benchmark median {r['bench_median_recall']:.1f}", flush=True)
             for k in ks:
                 modes = {"both": (True, False), "on": (True,), "off": (False,)}[args.replay]
                 for rep in modes:
                     if not rep and args.replay == "both" and k not in no_replay_ks:
                         continue
-                    state, cost = finetune(ckpt, dom, k, replay if rep else None, args.steps, args.lr,
+                    state, cost = finetune(tuned, dom, k, replay if rep else None, args.steps, args.lr,
                                            args.precision)
-                    path = work / "ckpt" / f"{dom.name}_k{k}_{'replay' if rep else 'plain'}.pth"
-                    save_checkpoint(path, {**ckpt, "model_state_dict": state, "adapt": {"domain": dom.name, "k": k,
-                                                                                         "replay": rep, **cost}})
+                    tag = f"_in{size}" if size != trained_input else ""
+                    path = work / "ckpt" / f"{dom.name}_k{k}_{'replay' if rep else 'plain'}{tag}.pth"
+                    save_checkpoint(path, {**tuned, "model_state_dict": state, "adapt": {
+                        "domain": dom.name, "k": k, "replay": rep, "input_size": size, **cost}})
                     print(f"adapt: wrote {shown(path)}", flush=True)
                     sc = score(path, "after", dom, bench, args.precision)
-                    results["runs"].append({"domain": dom.name, "k": k, "replay": rep, "cost": cost, "score": sc})
+                    results["runs"].append({"domain": dom.name, "k": k, "replay": rep, "input_size": size,
+                                            "cost": cost, "score": sc})
                     print(f"adapt: {dom.name} K={k} replay={'on' if rep else 'off'}: recall {base['recall']:.1f} -> "
                           f"{sc['recall']:.1f}, 1-precision {base['precision1']:.1f} -> {sc['precision1']:.1f}, "
                           f"benchmark median {base['bench_median_recall']:.1f} -> {sc['bench_median_recall']:.1f} "

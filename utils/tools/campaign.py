@@ -415,7 +415,8 @@ def append_curve(path: Path, state: dict, scores: dict, run_minutes: float, weig
     line = {"date": datetime.datetime.now().isoformat(timespec="minutes"), "machine": machine(),
             "cpu_flags": cpu_flags(), "threads": last.get("threads", torch.get_num_threads()),
             "precision": last.get("precision", ""), "run_minutes": f"{run_minutes:.1f}",
-            "core_hours": f"{hours:.3f}", "samples_seen": samples,
+            # below 0.01 (a test's few steps on a fast CPU) three decimals would round it to zero
+            "core_hours": f"{hours:.3f}" if hours >= 0.01 or hours == 0 else f"{hours:.6f}", "samples_seen": samples,
             **{k: (f"{v:.2f}" if isinstance(v, float) else v) for k, v in scores.items() if k in CURVE_FIELDS},
             "weights": weights, "commit": git_commit()}
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -484,9 +485,11 @@ def plot_curve(csv_path: Path, png_path: Path) -> bool:
                 y = [float(r[col]) if r.get(col) not in ("", None) else math.nan for r in part]
                 ax.plot(x, y, style, color=f"C{c}", alpha=1.0 if latest else 0.3,
                         label=name if latest else None)
-        ax.set_xscale("log")
-        # a span of less than a decade has no major log ticks and overlapping minor labels: label the points
         xs = sorted({float(r[key]) for r in rows})
+        # a start of zero (a new campaign from random weights; core-hours rounded to 0.000 after a few fast steps)
+        # has no place on a log axis
+        ax.set_xscale("log" if xs[0] > 0 else "linear")
+        # a span of less than a decade has no major log ticks and overlapping minor labels: label the points
         ax.set_xticks(xs, [f"{v:,.4g}" for v in xs], rotation=45, fontsize=7)
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(label)

@@ -131,3 +131,28 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     assert adapt.main(["--bench_rows", "nope=1", "--domains", "far", "--k", "1", "--test_num", "1",
                        "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o"), "--replay", "off"]) == 2
     assert "no such benchmark row" in capsys.readouterr().err
+
+
+def test_a_larger_input_is_fine_tuned_stored_and_scored_before_fine_tuning_too(tmp_path, tiny_dataset, capsys):
+    root = tiny_dataset(4, 3)
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pth")
+    trained = read_checkpoint(ckpt)["data_config"]["input_size"]
+    size = trained + 64
+    out = tmp_path / "out"
+    args = ["--ckpt", str(ckpt), "--domains", str(root), "--k", "2", "--steps", "1", "--replay", "off",
+            "--bench_rows", "clutter=on", "--bench_num", "2", "--threads", "1", "--work", str(tmp_path / "work"),
+            "--out", str(out), "--input_size", str(size)]
+    assert adapt.main(args) == 0
+    res = json.loads((out / "adaptation.json").read_text())
+    after = read_checkpoint(tmp_path / "work" / "ckpt" / f"{root.name}_k2_plain_in{size}.pth")
+    assert after["data_config"]["input_size"] == size and after["adapt"]["input_size"] == size
+    assert res["runs"][0]["input_size"] == size and res["settings"]["trained_input"] == trained
+    # the starting model read at the larger input, without fine-tuning, as the benchmark reads it
+    direct = gb.evaluate_folder(gb.load_column("check", str(ckpt), "cpu", "auto", 4, input_size=size),
+                                root / "val_dataset")
+    assert res["base_at_input"][root.name]["recall"] == pytest.approx(direct["recall"], nan_ok=True)
+    md = (out / "adaptation.md").read_text()
+    assert f"read at input {size}" in md
+    assert [ln.split("|")[4].strip() for ln in md.splitlines() if ln.startswith(f"| {root.name} |")] == [str(size)]
+    assert adapt.main([*args[:-1], "100"]) == 2
+    assert "multiple of 64" in capsys.readouterr().err

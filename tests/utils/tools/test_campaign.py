@@ -176,3 +176,26 @@ def test_a_run_scored_on_other_tuning_sets_rescores_its_start(tmp_path, init, ti
     assert now[2]["core_hours"] == now[1]["core_hours"] and now[2]["tuning_sets"] == now[3]["tuning_sets"]
     assert now[2]["tuning_median_recall"] == now[1]["tuning_median_recall"]  # same weights, same sets here
     assert [len(g) for g in cp.curve_groups(now)] == [2, 2]
+
+
+def test_the_curve_draws_a_campaign_whose_core_hours_are_all_zero(tmp_path) -> None:
+    # a new campaign from random weights starts at 0 core-hours; a few fast steps add less than 0.001
+    fields = {k: "" for k in cp.CURVE_FIELDS}
+    lines = [{**fields, "core_hours": h, "samples_seen": n, "tuning_median_recall": "10.0",
+              "tuning_worst_recall": "5.0", "default_recall": "12.0", "weights": "ema"}
+             for h, n in (("0.000", "0"), ("0.000", "8"))]
+    path = tmp_path / "curve.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cp.CURVE_FIELDS, lineterminator="\n")
+        w.writeheader()
+        w.writerows(lines)
+    assert cp.plot_curve(path, tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_few_seconds_of_training_are_not_rounded_to_zero_core_hours(tmp_path) -> None:
+    state = {"runs": [{"threads": 1, "precision": "fp32", "core_seconds": 2.0, "samples": 8}]}
+    scores = {k: 1.0 for k in ("tuning_median_recall", "tuning_worst_recall", "default_recall", "default_precision1")}
+    line = cp.append_curve(tmp_path / "curve.csv", state, scores, 0.1, "ema", at=(2.0 / 3600, 8))
+    assert 0 < float(line["core_hours"]) < 0.001
+    assert cp.append_curve(tmp_path / "curve.csv", state, scores, 0.1, "ema", at=(0.25, 7))["core_hours"] == "0.250"
