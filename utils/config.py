@@ -15,6 +15,7 @@ import math
 import os
 from dataclasses import asdict, dataclass, field, fields
 
+from data.files.camera import XTION_INTRINSICS
 from data.files.crop import CANVAS, DEFAULT_CROP, FRAME_SHAPE, CropBox
 from data.files.errors import UserError
 from data.samples.targets import SIGMA
@@ -119,6 +120,12 @@ class EvalSettings:
                                 "benchmark's protocol) and the one it chose; a value in (0, 1) fixes it: a peak "
                                 "counts when its heatmap value exceeds it (absolute; targets peak at 1.0)",
                            restore=False)
+    tape_size: float = opt(0.0, "side (mm) of the square tapes whose centroids the evaluated labels are: each "
+                                "peak moves along its approach direction by the difference between that tape's "
+                                "centroid inset and the one the checkpoint learned (utils/heatmaps/tip.py); 0: "
+                                "the dataset's meta.json tape_range when it has one, else no move", restore=False)
+    fx: float = opt(XTION_INTRINSICS[0], "focal length (px at 640x480) of the evaluated frames' camera: turns "
+                                         "--tape_size's millimetres into pixels", restore=False)
 
 
 @dataclass
@@ -352,7 +359,9 @@ def validate_config(cfg: Config, origin: dict[str, str] | None = None) -> None:
             raise bad(k, "must be 0 or more")
     if v["features"] < 8 or v["features"] % 2:
         raise bad("features", "must be an even number of at least 8 (each residual block halves it)")
-    for k in ("lr", "min_distance", "match_px", "f1_px"):
+    if v["tape_size"] < 0:
+        raise bad("tape_size", "must be 0 (the dataset's, or none) or a tape side in millimetres")
+    for k in ("lr", "min_distance", "match_px", "f1_px", "fx"):
         if v[k] <= 0:
             raise bad(k, "must be greater than 0")
     if 0 < v["epoch_samples"] < v["batch_size"]:

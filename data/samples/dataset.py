@@ -217,6 +217,7 @@ class CornerDataset(Dataset):
         # the corners' approach directions (sidecar): crop and letterbox keep angles, augmentation would not
         approach = read_approach(f.csv, names) if not cfg.augment else np.full(len(corners), np.nan)
         return {
+            "z_m": scene_depth(depth),
             "image": p.x,
             "target": torch.from_numpy(target)[None],
             "corners": torch.from_numpy(corners.astype(np.float32)),
@@ -242,5 +243,15 @@ def collate(batch: list[dict]) -> dict:
         "approach": approach,
         "geom": torch.stack([b["geom"] for b in batch]),
         "index": torch.tensor([b["index"] for b in batch]),
+        "z_m": torch.tensor([float(b.get("z_m", float("nan"))) for b in batch], dtype=torch.float64),
     }
+
+
+def scene_depth(depth: np.ndarray | None) -> float:
+    """The median valid depth of a cropped frame (metres): the table's distance, near enough to the towel's to
+    turn millimetres on it into pixels; NaN without depth."""
+    if depth is None:
+        return float("nan")
+    d = depth[np.isfinite(depth) & (depth > 0)]
+    return float(np.median(d)) if d.size else float("nan")
 

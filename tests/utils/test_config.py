@@ -114,3 +114,10 @@ def test_resuming_a_checkpoint_with_an_unknown_setting_names_it(tmp_path, capsys
     assert cli.main(["--ckpt", str(path), "--data_dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"error: {path}: stored configuration has an unknown setting 'warmup'", err
+
+
+@pytest.mark.parametrize("argv, msg", [(["--tape_size", "-1"], "--tape_size -1.0: must be 0"),
+                                       (["--fx", "0"], "--fx 0.0: must be greater than 0")])
+def test_the_tape_size_and_focal_length_are_checked(argv, msg):
+    with pytest.raises(ConfigError, match=msg):
+        parse_config(["--train", "False", *argv])

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from data.files.camera import XTION_INTRINSICS
 from data.files.errors import DatasetError, UserError
 from data.samples.letterbox import Letterbox
 from data.samples.preprocess import HEIGHT_NORMS, HEIGHT_RANGE_M, PreprocessSpec, preprocess
@@ -30,8 +31,6 @@ from utils.heatmaps.subpixel import refine_peaks
 from utils.live.grasp import approach_vector, table_normal
 from utils.metrics.calibration import probability
 
-# OpenNI's default Xtion/Kinect intrinsics for the 640x480 registered depth (fx, fy, cx, cy).
-XTION_INTRINSICS = (570.3422, 570.3422, 319.5, 239.5)
 DEFAULT_THRESHOLD = 0.3  # of the target gaussians' 1.0 peak
 MAX_CORNERS = 4  # a towel's
 DEPTH_WINDOW = 2  # a corner's depth: the median over a (2W+1)-square window

@@ -12,6 +12,7 @@ observed frequency over ``ECE_BINS`` equal-width bins.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -121,13 +122,17 @@ def calibration_summary(record: dict | None, peaks: Sequence, corners: Sequence)
     return {"ece": expected_calibration_error(p_all, y_all), "ece_peaks": int(len(p_all))}
 
 
-def approach_summary(errors: Sequence[float]) -> dict:
+def approach_summary(errors: Sequence[float], offsets: Sequence[float] = ()) -> dict:
     """The evaluation's approach figures: median angle error (degrees) of the matched corners with a known
-    approach, over those the estimate gave one for, and how many that was."""
+    approach, over those the estimate gave one for, and how many that was; the median offset (px) of their
+    peaks from the labels along the true direction, positive outward (NaN without offsets)."""
     e = np.asarray(errors, dtype=np.float64).reshape(-1)
     ok = e[np.isfinite(e)]
+    o = np.asarray(offsets, dtype=np.float64).reshape(-1)
+    o = o[np.isfinite(o)]
     return {"approach_median_deg": float(np.median(ok)) if len(ok) else float("nan"),
-            "approach_estimated": int(len(ok)), "approach_matched": int(len(e))}
+            "approach_estimated": int(len(ok)), "approach_matched": int(len(e)),
+            "approach_offset_px": float(np.median(o)) if len(o) else float("nan")}
 
 
 def format_grasp_line(approach: dict, calib: dict) -> str:
@@ -135,6 +140,9 @@ def format_grasp_line(approach: dict, calib: dict) -> str:
     if approach["approach_matched"]:
         a = (f" * Approach(deg): median error {approach['approach_median_deg']:.1f} over "
              f"{approach['approach_estimated']} of {approach['approach_matched']} matched corners")
+        off = approach.get("approach_offset_px", float("nan"))
+        if math.isfinite(off):
+            a += f", peaks {abs(off):.1f} px {'outside' if off > 0 else 'inside'} the labels along it (median)"
     else:
         a = " * Approach(deg): - (no matched corner with a known approach: sidecars imageN.json give it)"
     if calib["ece_peaks"]:

@@ -31,7 +31,34 @@ def row_figures(evaluator, folder: Path, names: list[str] | None) -> dict:
     from utils.tools.generalization import run_folder
 
     res = run_folder(evaluator, folder, names)
-    return {**approach_summary(res.approach_errors), "recall": res.summary["recall"], "images": res.summary["images"]}
+    return {**approach_summary(res.approach_errors, res.approach_offsets), "recall": res.summary["recall"],
+            "precision1": res.summary["precision1"], "images": res.summary["images"]}
+
+
+def tape_rows():
+    """Rows labelled with other tapes than the training data's 20-30 mm (a fixed fx, the one ``--fx`` assumes):
+    what the peaks' offset from such labels is, and what declaring the tape size gives."""
+    from data.files.camera import XTION_INTRINSICS
+    from utils.tools.generalization import Row
+
+    fx = [XTION_INTRINSICS[0]] * 2
+    return [Row(911, "tape", "8-12mm", "tapes 8-12 mm", (("tape_range", [0.008, 0.012]), ("fx_range", fx))),
+            Row(912, "tape", "35-45mm", "tapes 35-45 mm", (("tape_range", [0.035, 0.045]), ("fx_range", fx)))]
+
+
+def tape_figures(evaluator, folder: Path) -> dict:
+    """A tape row scored twice: the peaks where the checkpoint puts them, and moved for the row's declared tape
+    (its meta.json's tape_range)."""
+    cfg = evaluator.cfg
+    saved = cfg.eval.tape_size
+    try:
+        cfg.set("tape_size", evaluator.model_tape_mm or saved)  # the checkpoint's own tape: nothing moves
+        as_found = row_figures(evaluator, folder, None)
+        cfg.set("tape_size", 0.0)  # the dataset's own
+        declared = row_figures(evaluator, folder, None)
+    finally:
+        cfg.set("tape_size", saved)
+    return {"as_found": as_found, "declared": declared}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", default=str(DEFAULT_CACHE), help="folder of the generated rows")
     ap.add_argument("--data_dir", default=str(ROOT / "data"), help="default dataset: its val split too")
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
+    ap.add_argument("--tape_num", type=int, default=100, help="frames per tape row (0: none)")
     ap.add_argument("--out", default=str(DEFAULT_OUT))
     args = ap.parse_args(argv)
     try:
@@ -58,6 +86,15 @@ def main(argv: list[str] | None = None) -> int:
             rows.append({"row": row.key, **fig})
             print(f"approach: {row.key}: median error {fig['approach_median_deg']:.1f} deg over "
                   f"{fig['approach_estimated']} of {fig['approach_matched']} matched corners", flush=True)
+        tapes = []
+        for row in tape_rows() if args.tape_num > 0 else []:
+            folder, _ = gb.ensure_row(row, args.tape_num, Path(args.cache), workers=1)
+            fig = tape_figures(col.evaluator, folder / "val_dataset")
+            tapes.append({"row": row.key, "title": row.title, **fig})
+            a, d = fig["as_found"], fig["declared"]
+            print(f"approach: {row.key}: peaks {a['approach_offset_px']:+.1f} px from the labels along the approach "
+                  f"(recall {a['recall']:.1f}); tape declared: {d['approach_offset_px']:+.1f} px (recall "
+                  f"{d['recall']:.1f})", flush=True)
         default = None
         if (Path(args.data_dir) / "val_dataset").is_dir():
             default = row_figures(col.evaluator, Path(args.data_dir) / "val_dataset", None)
@@ -66,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         worst = max(rows, key=lambda r: r["approach_median_deg"] if math.isfinite(r["approach_median_deg"]) else -1)
         res = {"command": "python -m utils.tools.approach " + " ".join(argv if argv is not None else sys.argv[1:]),
                "rows": rows, "median_row_deg": median_row, "worst_row": worst["row"],
-               "worst_row_deg": worst["approach_median_deg"], "default_split": default}
+               "worst_row_deg": worst["approach_median_deg"], "default_split": default, "tapes": tapes}
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / "approach.json", (json.dumps(res, indent=1) + "\n").encode())
@@ -84,6 +121,18 @@ def main(argv: list[str] | None = None) -> int:
         md = (f"# Approach directions\n\n`{res['command']}`\n\nMedian over the rows of each row's median error: "
               f"{median_row:.1f} deg; worst row {worst['row']} ({worst['approach_median_deg']:.1f} deg).{d}\n\n"
               + "\n".join(lines) + "\n")
+        if tapes:
+            md += ("\n## Labels made with other tapes\n\nEach row is labelled at the centroids of tapes of its size "
+                   "(the training data's are 20-30 mm); fx is fixed at the one `--fx` assumes. Offset: the matched "
+                   "peaks' median distance from the labels along the true approach direction (+ outward). "
+                   "Declared: the evaluation read the row's tape size from its meta.json (or `--tape_size`) and "
+                   "moved each peak along its estimated approach direction (utils/heatmaps/tip.py).\n\n"
+                   "| row | frames | offset as found (px) | recall / 1-precision as found | offset, tape declared (px) "
+                   "| recall / 1-precision, tape declared |\n|---|---|---|---|---|---|\n")
+            md += "".join(f"| {t['title']} | {t['as_found']['images']} | {t['as_found']['approach_offset_px']:+.1f} | "
+                          f"{t['as_found']['recall']:.1f} / {t['as_found']['precision1']:.1f} | "
+                          f"{t['declared']['approach_offset_px']:+.1f} | {t['declared']['recall']:.1f} / "
+                          f"{t['declared']['precision1']:.1f} |\n" for t in tapes)
         atomic_write_bytes(out / "approach.md", md.encode())
         print(f"wrote {out / 'approach.md'}")
     except (UserError, DatasetError, CheckpointError, OSError) as e:

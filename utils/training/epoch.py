@@ -10,12 +10,14 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from data.files.camera import XTION_INTRINSICS
 from data.samples.angles import angle_difference_deg
 from data.samples.letterbox import Letterbox
 from data.samples.preprocess import HEIGHT_NORMS, HEIGHT_RANGE_M
 from utils.heatmaps.approach import APPROACH_RADIUS, MIN_HEIGHT_M, approach_angles
 from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD, find_peaks_torch
 from utils.heatmaps.subpixel import refine_peaks
+from utils.heatmaps.tip import mm_to_px, move_outward, offsets_along
 from utils.metrics.report import MATCH_PX, ImageScore, match_pairs, score_image, summarize
 from utils.runtime import autocast
 
@@ -27,12 +29,16 @@ class EvalSettings:
     match_px: float = MATCH_PX
     subpixel: bool = True
     approach: bool = False  # the input's channel 0 is the height above the table: approach directions readable
+    # peaks move this far outward (mm on the table) along their approach direction before they are scored: the
+    # checkpoint's label inset minus the evaluated labels' (utils/heatmaps/tip.py); 0 leaves them as found
+    tape_shift_mm: float = 0.0
+    fx: float = XTION_INTRINSICS[0]  # px: the evaluated frames' focal length, for tape_shift_mm
 
     @classmethod
     def of(cls, cfg) -> EvalSettings:
         """From a run's configuration (``utils.config.Config``): its peak settings and match radius."""
         return cls(cfg.peaks.min_distance, cfg.peaks.peak_threshold, cfg.eval.match_px, cfg.peaks.subpixel,
-                   bool(cfg.data.depth) and cfg.data.depth_norm in HEIGHT_NORMS)
+                   bool(cfg.data.depth) and cfg.data.depth_norm in HEIGHT_NORMS, fx=cfg.eval.fx)
 
 
 def heatmap_loss(outputs: list[torch.Tensor], target: torch.Tensor, stack_loss: str = "all") -> torch.Tensor:
@@ -64,22 +70,47 @@ def peaks_in_image_frame(heatmaps: torch.Tensor, geoms: torch.Tensor, ev: EvalSe
     return out
 
 
-def approach_errors(x: torch.Tensor, batch: dict, peaks: list, ev: EvalSettings) -> list[float]:
-    """Angle (degrees) between the estimated and the true approach direction of each matched corner whose true
-    one the sidecar gives (NaN where none could be estimated); estimated from the input's height channel about
-    the peak (utils/heatmaps/approach.py)."""
-    out = []
+def estimated_approach(height: np.ndarray, peaks_crop: np.ndarray, geo: Letterbox) -> np.ndarray:
+    """Degrees of the approach direction read at each cropped-frame peak from the input's height channel
+    (utils/heatmaps/approach.py); NaN where the cloth around it gives none. Letterboxing keeps angles."""
+    at = geo.to_input(np.asarray(peaks_crop, dtype=np.float64).reshape(-1, 2))
+    return approach_angles(height, at, APPROACH_RADIUS * geo.scale, MIN_HEIGHT_M / HEIGHT_RANGE_M)
+
+
+def approach_errors(x: torch.Tensor, batch: dict, peaks: list, ev: EvalSettings) -> tuple[list[float], list[float]]:
+    """For each matched corner whose true approach direction the sidecar gives: the angle (degrees) between the
+    estimated and the true direction (NaN where none could be estimated), and the peak's offset from the label
+    along the true direction (px, positive outward: utils/heatmaps/tip.py)."""
+    errors, offsets = [], []
     height = x[:, 0].float().cpu().numpy()
     for i, ((pk, _), corners, truth) in enumerate(zip(peaks, batch["corners"], batch["approach"])):
-        truth = truth.numpy()
-        pairs = [(p, c) for p, c in match_pairs(pk, corners.numpy(), ev.match_px) if np.isfinite(truth[c])]
+        truth, corners = truth.numpy(), corners.numpy()
+        pairs = [(p, c) for p, c in match_pairs(pk, corners, ev.match_px) if np.isfinite(truth[c])]
         if not pairs:
             continue
-        geo = Letterbox.from_array(batch["geom"][i].tolist())
-        at = geo.to_input(np.asarray(pk, dtype=np.float64).reshape(-1, 2)[[p for p, _ in pairs]])
-        est = approach_angles(height[i], at, APPROACH_RADIUS * geo.scale, MIN_HEIGHT_M / HEIGHT_RANGE_M)
+        pk = np.asarray(pk, dtype=np.float64).reshape(-1, 2)
+        at = pk[[p for p, _ in pairs]]
+        est = estimated_approach(height[i], at, Letterbox.from_array(batch["geom"][i].tolist()))
         # NaN where the cloth around the peak gives no direction: counted, so the median is not of the easy ones
-        out += [angle_difference_deg(e, truth[c]) if np.isfinite(e) else float("nan") for e, (_, c) in zip(est, pairs)]
+        errors += [angle_difference_deg(e, truth[c]) if np.isfinite(e) else float("nan")
+                   for e, (_, c) in zip(est, pairs)]
+        cs = [c for _, c in pairs]
+        offsets += offsets_along(at, corners[cs], truth[cs]).tolist()
+    return errors, offsets
+
+
+def shift_peaks(x: torch.Tensor, batch: dict, peaks: list, ev: EvalSettings) -> list:
+    """Each image's peaks moved ``ev.tape_shift_mm`` outward along their estimated approach directions, in
+    pixels at the frame's median depth (peaks without a direction, or frames without depth, stay)."""
+    height = x[:, 0].float().cpu().numpy()
+    out = []
+    for i, (pk, val) in enumerate(peaks):
+        pk = np.asarray(pk, dtype=np.float64).reshape(-1, 2)
+        dist = mm_to_px(ev.tape_shift_mm, float(batch["z_m"][i]), ev.fx) if "z_m" in batch else float("nan")
+        if len(pk) and math.isfinite(dist):
+            ang = estimated_approach(height[i], pk, Letterbox.from_array(batch["geom"][i].tolist()))
+            pk = move_outward(pk, ang, dist)
+        out.append((pk, val))
     return out
 
 
@@ -145,6 +176,7 @@ class EvalResult:
     heatmaps: list = field(default_factory=list)  # per image: last heatmap (input frame), when kept
     corners: list = field(default_factory=list)  # per image: (K, 2) corners in crop frame, NaN = invisible
     approach_errors: list = field(default_factory=list)  # degrees, per matched corner with a known approach
+    approach_offsets: list = field(default_factory=list)  # px outward of the label, the same corners
 
 
 @torch.no_grad()
@@ -164,11 +196,15 @@ def evaluate(model: torch.nn.Module, loader, device: torch.device, precision: st
         count += x.shape[0]
         heat = outputs[-1].float().cpu()
         peaks = peaks_in_image_frame(heat, batch["geom"], ev)
+        if ev.tape_shift_mm and ev.approach:
+            peaks = shift_peaks(x, batch, peaks, ev)
         res.peaks += peaks
         res.corners += [c.numpy() for c in batch["corners"]]
         res.scores += [score_image(pk, c.numpy(), ev.match_px) for (pk, _), c in zip(peaks, batch["corners"])]
         if ev.approach and "approach" in batch:
-            res.approach_errors += approach_errors(x, batch, peaks, ev)
+            errors, offsets = approach_errors(x, batch, peaks, ev)
+            res.approach_errors += errors
+            res.approach_offsets += offsets
         if keep_heatmaps:
             res.heatmaps += [h[0].numpy() for h in heat]
     res.summary = {"loss": total / count if count else math.nan, "samples": count, **summarize(res.scores)}

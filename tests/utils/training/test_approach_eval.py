@@ -97,3 +97,58 @@ def test_the_approach_tool_writes_rows_and_the_default_split(towels, tmp_path):
     direct = approach_summary(_errors(towels))
     assert res["default_split"]["approach_median_deg"] == pytest.approx(direct["approach_median_deg"], nan_ok=True)
     assert "| clutter=on | 2 |" in (out / "approach.md").read_text()
+
+
+def test_the_line_gives_the_peaks_offset_along_the_approach():
+    line = format_grasp_line(approach_summary([10.0, 20.0], [-3.0, -1.0, float("nan")]), {"ece": 0.0, "ece_peaks": 0})
+    assert line.startswith(" * Approach(deg): median error 15.0 over 2 of 2 matched corners, peaks 2.0 px inside "
+                           "the labels along it (median)\t")
+    assert ", peaks 1.5 px outside" in format_grasp_line(approach_summary([5.0], [1.5]), {"ece": 0.0, "ece_peaks": 0})
+
+
+def test_a_datasets_tape_size_comes_from_its_meta(tmp_path):
+    from utils.training.evaluate import dataset_tape_mm
+
+    def meta(params) -> Path:
+        d = tmp_path / str(len(list(tmp_path.iterdir())))
+        (d / "val_dataset").mkdir(parents=True)
+        (d / "meta.json").write_text(json.dumps({"params": params}))
+        return d / "val_dataset"
+
+    assert dataset_tape_mm(meta({"profile": "report", "tape_range": [0.01, 0.02]})) == pytest.approx(15.0)
+    assert dataset_tape_mm(meta({"profile": "wide", "tape_range": [0.02, 0.03],
+                                 "wide": {"tape_range": [0.008, 0.012]}})) == pytest.approx(10.0)
+    assert dataset_tape_mm(meta({"profile": "wide", "tape_range": [0.5, 0.5], "wide": {}})) == pytest.approx(25.0)
+    assert dataset_tape_mm(meta({"profile": "report"})) is None
+    assert dataset_tape_mm(tmp_path / "nowhere" / "val_dataset") is None
+
+
+@pytest.fixture(scope="module")
+def small_tapes(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tapes")
+    generate(out, GenParams(num=10, seed=4322, engine="procedural", profile="wide", val_fraction=1.0,
+                            wide={"tape_range": [0.008, 0.012], "fx_range": [570.3422, 570.3422]}), progress=False)
+    return out / "val_dataset"
+
+
+def test_declaring_the_labels_tape_moves_the_peaks_onto_them(small_tapes):
+    from utils.heatmaps.tip import mm_to_px, tape_shift_mm
+
+    col = gb.load_column("t", str(SHIPPED), "cpu", "fp32", 4)
+    ev = col.evaluator
+    ds = ev.dataset(small_tapes)
+    assert ev.data_tape_mm(ds) == pytest.approx(10.0) and ev.settings_for(ds).tape_shift_mm > 0
+    ev.cfg.set("tape_size", 25.0)  # the checkpoint's own tape: the peaks stay where the network puts them
+    found = ev.run(ds, show_progress=False)
+    ev.cfg.set("tape_size", 0.0)  # the dataset's (meta.json): 10 mm
+    moved = ev.run(ds, show_progress=False)
+    before = approach_summary(found.approach_errors, found.approach_offsets)["approach_offset_px"]
+    after = approach_summary(moved.approach_errors, moved.approach_offsets)["approach_offset_px"]
+    # the network learned 25 mm tapes: against 10 mm labels its peaks sit inside them; moved, they sit on them
+    assert before < -2.0 and abs(after) < abs(before) - 1.5
+    # each peak moved by the shift in pixels at its frame's depth, or not at all where no direction was read
+    z = np.array([ds[i]["z_m"] for i in range(len(ds))])
+    for i, ((a, _), (b, _)) in enumerate(zip(found.peaks, moved.peaks)):
+        d = np.hypot(*(np.asarray(b) - np.asarray(a)).T)
+        want = mm_to_px(tape_shift_mm(25.0, 10.0), z[i], 570.3422)
+        assert np.all(np.isclose(d, want, atol=1e-6) | (d == 0)) and (d > 0).any()
