@@ -39,7 +39,7 @@ def data_config(cfg: Config, train: bool) -> DataConfig:
     return DataConfig(crop=crop, input_size=d.input_size, sigma=d.sigma, channels=d.channels,
                       depth=d.depth, augment=train and d.augment, rotate=d.rotate, seed=cfg.train.seed,
                       depth_norm=d.depth_norm, scale_aug=d.scale_aug, warp_aug=d.warp_aug,
-                      noise_aug=d.noise_aug)
+                      noise_aug=d.noise_aug, target=d.target if train else "label")
 
 
 def split_dir(cfg: Config, split: str) -> Path:

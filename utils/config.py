@@ -58,6 +58,10 @@ class DataSettings:
     noise_aug: float = opt(0.0, "random depth noise up to this std (normalised units), holes and blur during "
                                 "training (0 = off)")
     augment: bool = opt(True, "flip / crop-and-rescale / rotation augmentation of the training split")
+    target: str = opt("label", "what the training heatmaps peak on: label (the CSVs' tape centroids, the "
+                               "report's) or tip (the cloth's corner from the sidecars imageN.json; evaluation "
+                               "still scores against the labels, moving the peaks by the tape's inset: "
+                               "--tape_size)", choices=("label", "tip"), stored=("data_config",))
     workers: int = opt(0, "data loader worker processes", restore=False)
     max_samples: int = opt(0, "use only the first N samples of each split (0 = all); for quick runs")
     skip_bad: bool = opt(False, "check every sample before training and skip broken ones (a warning each, a count "

@@ -22,7 +22,7 @@ from data.files.images import read_depth, read_rgb
 from data.files.labels import read_corners_csv
 from data.files.layout import SampleFiles, list_samples
 from data.files.opencv import cv2
-from data.files.sidecar import read_approach
+from data.files.sidecar import read_approach, read_tips
 from data.samples import transforms as T
 from data.samples.preprocess import PreprocessSpec, crop_and_normalise, preprocess
 from data.samples.targets import SIGMA, gaussian_heatmap
@@ -42,6 +42,7 @@ class DataConfig:
     scale_aug: float = 0.0
     warp_aug: float = 0.0
     noise_aug: float = 0.0
+    target: str = "label"  # what the heatmaps peak on: the labels (tape centroids) or the sidecars' cloth tips
 
     @property
     def spec(self) -> PreprocessSpec:
@@ -204,6 +205,8 @@ class CornerDataset(Dataset):
         cfg = self.cfg
         f = self.files[idx]
         depth, rgb, corners, names = self._read_named(f)
+        if cfg.target == "tip":
+            corners = tips_of(f.csv, names, corners)
         aug = None
         if cfg.augment:
             rng = np.random.default_rng([cfg.seed, self.epoch, idx])
@@ -245,6 +248,20 @@ def collate(batch: list[dict]) -> dict:
         "index": torch.tensor([b["index"] for b in batch]),
         "z_m": torch.tensor([float(b.get("z_m", float("nan"))) for b in batch], dtype=torch.float64),
     }
+
+
+def tips_of(csv_path: Path, names: list[str], corners: np.ndarray) -> np.ndarray:
+    """The visible corners' cloth tips from the sidecar, in place of their labels; a visible corner without one
+    is an error naming the file (training on tips needs generated data, or sidecars that give them)."""
+    tips = read_tips(csv_path, names)
+    visible = np.isfinite(corners).all(axis=1)
+    if (missing := visible & ~np.isfinite(tips).all(axis=1)).any():
+        which = ", ".join(n for n, m in zip(names, missing) if m)
+        raise DatasetError(f"{Path(csv_path).with_suffix('.json')}: no cloth tip for visible corner(s) {which} "
+                           f"(--target tip reads them from the sidecar)")
+    out = corners.copy()
+    out[visible] = tips[visible]
+    return out
 
 
 def scene_depth(depth: np.ndarray | None) -> float:

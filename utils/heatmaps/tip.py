@@ -23,7 +23,10 @@ LABEL_TAPE_MM = 25.0
 
 
 def checkpoint_tape_mm(data_config: dict) -> float:
-    """The tape side (mm) of the labels a checkpoint was trained on (0: the cloth's tip itself)."""
+    """The tape side (mm) of the labels a checkpoint was trained on (0: the cloth's tip itself, ``--target
+    tip``)."""
+    if (data_config or {}).get("target") == "tip":
+        return 0.0
     v = (data_config or {}).get("tape_mm")
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else LABEL_TAPE_MM
 

@@ -112,7 +112,7 @@ def new_state(init: str, settings: CampaignSettings) -> dict:
         if key not in ckpt:
             raise CheckpointError(f"{init}: checkpoint has no {key}; a campaign starts from a trained model")
     return {"format": STATE_FORMAT, "settings": settings.to_dict(), "init": shown(init),
-            "model_config": ckpt["model_config"], "data_config": ckpt["data_config"],
+            "model_config": ckpt["model_config"], "data_config": {**ckpt["data_config"], "target": settings.target},
             "weights": pack(ckpt["model_state_dict"]), "ema": pack(ckpt["model_state_dict"]),
             "position": vars(Position()), "step": 0, "samples_seen": 0, "cpu_seconds": 0.0, "runs": [],
             "last_eval_s": EVAL_RESERVE_S}
@@ -129,7 +129,8 @@ def checkpoint_payload(state: dict, weights: str = "ema") -> dict:
     cfg = {"train": {"batch_size": s.batch_size, "lr": s.lr, "seed": s.seed, "stack_loss": s.stack_loss},
            "data": {"rotate": s.rotate, "scale_aug": s.scale_aug, "warp_aug": s.warp_aug, "noise_aug": s.noise_aug}}
     return {"epoch": int(state["step"]), "model_state_dict": unpack(state[weights]),
-            "model_config": state["model_config"], "data_config": state["data_config"], "config": cfg,
+            "model_config": state["model_config"], "data_config": {**state["data_config"], "target": s.target},
+            "config": cfg,
             "history": [], "best_score": float("nan"), "loss": float("nan"),
             "campaign": {"samples_seen": total_samples(state), "core_hours": total_core_hours(state),
                          "weights": weights}}
@@ -203,8 +204,9 @@ def chunk_dataset(folders: list[Path], state: dict, settings: CampaignSettings):
     from utils.builders import data_config
     from utils.config import Config
 
-    cfg = Config.of(**state["data_config"], rotate=settings.rotate, scale_aug=settings.scale_aug,
-                    warp_aug=settings.warp_aug, noise_aug=settings.noise_aug, seed=settings.seed)
+    cfg = Config.of(**{**state["data_config"], "target": settings.target}, rotate=settings.rotate,
+                    scale_aug=settings.scale_aug, warp_aug=settings.warp_aug, noise_aug=settings.noise_aug,
+                    seed=settings.seed)
     parts = [CornerDataset(f, data_config(cfg, train=True)) for f in folders]
     return ConcatDataset(parts), parts
 
@@ -541,6 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --score_checkpoint: the compute and samples that checkpoint had had")
     ap.add_argument("--lr", type=float, default=d.lr, help="a new campaign's RMSprop learning rate")
     ap.add_argument("--ema_decay", type=float, default=d.ema_decay, help="a new campaign's weight-average decay")
+    ap.add_argument("--target", default=d.target, choices=("label", "tip"),
+                    help="a new campaign's heatmap target: the labels (tape centroids) or the cloth tips (sidecars)")
     ap.add_argument("--batch_size", type=int, default=d.batch_size, help="a new campaign's batch size")
     ap.add_argument("--chunk", default=f"{d.chunk_wide},{d.chunk_physics},{d.chunk_report}", metavar="W,P,R",
                     help="a new campaign's chunk: wide procedural, wide physics and report-profile samples")
@@ -552,7 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # fixed when a campaign starts
-NEW_ONLY = ("lr", "ema_decay", "batch_size", "chunk", "passes", "tuning_num", "tuning_rows")
+NEW_ONLY = ("lr", "ema_decay", "batch_size", "chunk", "passes", "tuning_num", "tuning_rows", "target")
 
 
 def settings_of(args) -> CampaignSettings:
@@ -575,7 +579,7 @@ def settings_of(args) -> CampaignSettings:
         raise CampaignError(f"--ema_decay {args.ema_decay}: must be in [0, 1)")
     return CampaignSettings(lr=args.lr, ema_decay=args.ema_decay, batch_size=args.batch_size, passes=args.passes,
                             chunk_wide=w, chunk_physics=p, chunk_report=r, tuning_num=args.tuning_num,
-                            tuning_rows=",".join(rows))
+                            tuning_rows=",".join(rows), target=args.target)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -47,6 +47,7 @@ class CampaignSettings:
     warp_aug: float = 0.04
     noise_aug: float = 0.03
     stack_loss: str = "all"
+    target: str = "label"  # the heatmaps peak on the labels (tape centroids) or the cloth tips (``--target``)
     tuning_num: int = 60  # samples per tuning row
     tuning_rows: str = ""  # comma-separated benchmark row keys (empty: every row)
     # compute and samples already in the initial weights (the shipped model's rounds, docs/results.md)

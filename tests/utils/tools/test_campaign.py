@@ -199,3 +199,27 @@ def test_a_few_seconds_of_training_are_not_rounded_to_zero_core_hours(tmp_path) 
     line = cp.append_curve(tmp_path / "curve.csv", state, scores, 0.1, "ema", at=(2.0 / 3600, 8))
     assert 0 < float(line["core_hours"]) < 0.001
     assert cp.append_curve(tmp_path / "curve.csv", state, scores, 0.1, "ema", at=(0.25, 7))["core_hours"] == "0.250"
+
+
+def test_a_campaign_on_tips_trains_on_them_and_says_so_in_its_checkpoints(tmp_path, init, monkeypatch) -> None:
+    from utils.heatmaps.tip import checkpoint_tape_mm
+
+    seen = []
+    real = cp.chunk_dataset
+
+    def spy(folders, state, settings):
+        ds, parts = real(folders, state, settings)
+        seen.extend(p.cfg.target for p in parts)
+        return ds, parts
+
+    monkeypatch.setattr(cp, "chunk_dataset", spy)
+    assert cp.main(_args(tmp_path, "--init", str(init), "--minutes", "30", "--max_steps", "1", *NEW,
+                         "--target", "tip")) == 0
+    assert seen and set(seen) == {"tip"}
+    s = _state(tmp_path)
+    assert s["settings"]["target"] == "tip" and s["data_config"]["target"] == "tip"
+    out = tmp_path / "export.pth"
+    assert cp.main(_args(tmp_path, "--export", str(out))) == 0
+    dc = torch.load(out, weights_only=True)["data_config"]
+    assert dc["target"] == "tip" and checkpoint_tape_mm(dc) == 0.0  # evaluated: peaks move inward to the labels
+    assert cp.main(_args(tmp_path, "--minutes", "30", "--max_steps", "1", "--target", "label")) == 2
