@@ -75,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--min_p", type=float, default=0.0,
                     help="only corners whose calibrated probability (JSON 'p': within 8 px of a corner) reaches "
                          "this; needs a calibrated checkpoint (python -m utils.tools.calibrate)")
+    ap.add_argument("--grasp_inset", type=or_default(float, None), default=None, metavar="MM",
+                    help="grasp points this far (mm on the table) inside the cloth's tip, along each corner's "
+                         "approach direction (JSON grasp_xyz, the PoseArray's positions; tip_xyz is the tip); "
+                         "default: where the report's 25 mm tapes put the labels, 17.7 mm (for the shipped "
+                         "model, which learned them, the detected point); 0: the tip")
     ap.add_argument("--min_distance", type=float, default=MIN_DISTANCE,
                     help="min distance between corners, crop pixels")
     ap.add_argument("--subpixel", type=str2bool, default=True, metavar="BOOL", nargs="?", const=True,
@@ -263,6 +268,7 @@ def check_args(args: argparse.Namespace) -> None:
     rules = [("threshold", args.threshold > 0, "must be greater than 0"),
              ("max_corners", args.max_corners >= 1, "must be at least 1"),
              ("min_p", 0 <= args.min_p <= 1, "must be in [0, 1]"),
+             ("grasp_inset", args.grasp_inset is None or args.grasp_inset >= 0, "must be 0 (the tip) or more"),
              ("window", args.window >= 0, "must be 0 or more"),
              ("average", args.average >= 1, "must be at least 1 (1 = no averaging)"),
              ("average_reset_mm", args.average_reset_mm > 0, "must be greater than 0"),
@@ -348,7 +354,7 @@ def _run(args: argparse.Namespace, stop: StopSignal) -> int:
         raise UserError("--display on, but no display is available (OpenCV without GUI or no $DISPLAY); "
                          "use --video FILE.mp4 or --frames DIR")
     kw = {"threshold": args.threshold, "max_corners": args.max_corners, "min_distance": args.min_distance,
-          "subpixel": args.subpixel, "window": args.window, "min_p": args.min_p}
+          "subpixel": args.subpixel, "window": args.window, "min_p": args.min_p, "grasp_inset_mm": args.grasp_inset}
     det = CornerDetector.from_checkpoint(args.ckpt, backend=args.backend, onnx_path=args.onnx,
                                          precision=args.precision, device=args.device,
                                          compile=args.compile, input_size=args.input_size, crop=args.crop, **kw)

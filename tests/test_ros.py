@@ -10,6 +10,7 @@ packages and roscore) the live tests are skipped with the reason; the pure helpe
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -395,7 +396,7 @@ def frames_dir(tmp_path_factory) -> Path:
 def reference(ckpt, frames_dir, ros_env) -> list[dict]:
     """What ``--source DIR`` gives for the same frames (with the camera_info's intrinsics)."""
     r = subprocess.run([sys.executable, "realtime.py", "--ckpt", str(ckpt), "--source", str(frames_dir),
-                        "--threshold", "0.01", "--intrinsics", INTR_S, "--display", "off"],
+                        "--threshold", "0.01", "--intrinsics", INTR_S, "--display", "off", *GRASP],
                        cwd=ROOT, env=ros_env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in r.stdout.splitlines()]
@@ -406,6 +407,11 @@ def reference(ckpt, frames_dir, ros_env) -> list[dict]:
 def topics(ns: str) -> dict[str, str]:
     return {"depth": f"/{ns}/depth_registered/image_raw", "rgb": f"/{ns}/rgb/image_raw",
             "info": f"/{ns}/depth_registered/camera_info"}
+
+
+# the grasp points 5 mm inside the tips: 17.7 - 5 mm outward of the peaks of a model of 25 mm tapes' centroids
+GRASP = ("--grasp_inset", "5")
+GRASP_MOVE_M = (25.0 / math.sqrt(2) - 5.0) / 1000.0
 
 
 def node_cmd(ckpt: Path, ns: str, *extra: str) -> list[str]:
@@ -425,8 +431,15 @@ def assert_matches(poses: dict, ref: dict) -> None:
     want = [c for c in ref["corners"] if c["xyz_m"] is not None]
     assert len(poses["xyz"]) == len(want), (poses, ref)
     for xyz, c in zip(poses["xyz"], want):  # ranked by score, as the JSON line
-        assert np.allclose(reprojected(xyz), c["frame_rc"], atol=1.0), (xyz, c)
-        assert xyz[2] == pytest.approx(c["depth_m"], abs=1e-4)
+        # each pose at the folder run's grasp point: GRASP's inset inside the tip along the approach direction,
+        # so away from the detected point wherever a direction was read; at the detected point elsewhere
+        assert np.allclose(xyz, c["grasp_xyz"], atol=1e-4), (xyz, c)
+        if c["approach_xyz"] is None:
+            assert np.allclose(reprojected(xyz), c["frame_rc"], atol=1.0), (xyz, c)
+            assert xyz[2] == pytest.approx(c["depth_m"], abs=1e-4)
+        else:
+            moved = np.subtract(c["grasp_xyz"], c["xyz_m"])
+            assert np.allclose(moved, GRASP_MOVE_M * np.asarray(c["approach_xyz"]), atol=2e-4), (moved, c)
 
 
 @needs_ros
@@ -630,7 +643,7 @@ def _publish_and_record(ros_env, ckpt, frames_dir, ns: str) -> tuple[dict, dict[
     the stamp -> frame map, and the node's final line."""
     out_ns = f"/corners_{ns}"
     node = Proc(node_cmd(ckpt, ns, "--publish", "--poses_topic", f"{out_ns}/poses", "--json_topic", f"{out_ns}/json",
-                         "--markers_topic", f"{out_ns}/markers", "--image_topic", f"{out_ns}/image"), ros_env)
+                         "--markers_topic", f"{out_ns}/markers", "--image_topic", f"{out_ns}/image", *GRASP), ros_env)
     peer = None
     try:
         peer = Peer(ros_env, frames_dir, topics(ns), out_ns=out_ns)

@@ -28,6 +28,7 @@ from data.samples.preprocess import HEIGHT_NORMS, HEIGHT_RANGE_M, PreprocessSpec
 from utils.heatmaps.approach import APPROACH_RADIUS, MIN_HEIGHT_M, approach_angles
 from utils.heatmaps.peaks import MIN_DISTANCE, find_peaks_torch
 from utils.heatmaps.subpixel import refine_peaks
+from utils.heatmaps.tip import LABEL_TAPE_MM, centroid_inset_mm, checkpoint_tape_mm
 from utils.live.grasp import approach_vector, table_normal
 from utils.metrics.calibration import probability
 
@@ -63,6 +64,11 @@ class Corner:
     p: float | None = None  # calibrated probability of a corner within 8 px (None: the checkpoint has no calibration)
     approach_deg: float | None = None  # outward direction in the image (data/samples/angles.py); None: unknown
     approach_xyz: tuple[float, float, float] | None = None  # the same on the table, unit vector, camera frame
+    # the cloth's tip (the peak moved out by the inset of the labels the checkpoint learned) and the grasp point
+    # (the tip moved in by --grasp_inset), both along approach_xyz, camera frame, metres; without an approach
+    # direction: no tip, and the grasp point is the detected point
+    tip_xyz: tuple[float, float, float] | None = None
+    grasp_xyz: tuple[float, float, float] | None = None
 
     def as_dict(self) -> dict:
         r = _round_to
@@ -72,7 +78,9 @@ class Corner:
                 "xyz_m": None if self.xyz_m is None else [r(v, 4) for v in self.xyz_m],
                 "p": None if self.p is None else r(self.p, 3),
                 "approach_deg": None if self.approach_deg is None else r(self.approach_deg, 1),
-                "approach_xyz": None if self.approach_xyz is None else [r(v, 4) for v in self.approach_xyz]}
+                "approach_xyz": None if self.approach_xyz is None else [r(v, 4) for v in self.approach_xyz],
+                "tip_xyz": None if self.tip_xyz is None else [r(v, 4) for v in self.tip_xyz],
+                "grasp_xyz": None if self.grasp_xyz is None else [r(v, 4) for v in self.grasp_xyz]}
 
 
 @dataclass
@@ -304,6 +312,19 @@ def choose_precision(precision: str, device: torch.device, warn: bool = True) ->
     return p
 
 
+def grasp_points(xyz, approach_xyz, label_inset_m: float, grasp_inset_m: float):
+    """(tip, grasp point) of a detected point: out along the approach direction by the learned labels' inset,
+    then back in by the grasp inset (metres on the table); (None, the point) without a direction."""
+    if xyz is None:
+        return None, None
+    if approach_xyz is None:
+        return None, tuple(float(v) for v in xyz)
+    tip = tuple(float(x + label_inset_m * d) for x, d in zip(xyz, approach_xyz))
+    if grasp_inset_m == label_inset_m:  # the detected point itself, bit for bit
+        return tip, tuple(float(v) for v in xyz)
+    return tip, tuple(float(t - grasp_inset_m * d) for t, d in zip(tip, approach_xyz))
+
+
 # --- the detector ----------------------------------------------------------------------
 class CornerDetector:
     """Frame -> ranked corners. ``net`` is the test seam: any (B,C,S,S) -> (B,1,S,S) callable."""
@@ -312,11 +333,16 @@ class CornerDetector:
                  max_corners: int = MAX_CORNERS, min_distance: float = MIN_DISTANCE, subpixel: bool = True,
                  intrinsics: Sequence[float] = XTION_INTRINSICS, window: int = DEPTH_WINDOW,
                  device: torch.device | None = None, name: str = "model", calibration: dict | None = None,
-                 min_p: float = 0.0):
+                 min_p: float = 0.0, label_tape_mm: float = LABEL_TAPE_MM, grasp_inset_mm: float | None = None):
         if min_p > 0 and calibration is None:
             raise UserError(f"--min_p {min_p}: {name} has no peak calibration (python -m utils.tools.calibrate "
                             f"adds one)")
         self.calibration, self.min_p = calibration, float(min_p)
+        # the peaks sit this far inside the tips (the labels it learned); grasp points this far, by default where
+        # the report's tapes put the labels (for a model of such labels, the detected points themselves)
+        self.label_inset_m = centroid_inset_mm(label_tape_mm) / 1000.0
+        self.grasp_inset_m = (centroid_inset_mm(LABEL_TAPE_MM) if grasp_inset_mm is None
+                              else float(grasp_inset_mm)) / 1000.0
         self.spec, self.net = spec, net
         self.threshold, self.max_corners, self.min_distance = float(threshold), int(max_corners), float(min_distance)
         self.subpixel = bool(subpixel)
@@ -354,8 +380,9 @@ class CornerDetector:
             raise ValueError(f"unknown backend {backend!r}; choose torch or onnx")
         from utils.checkpoint import read_checkpoint
 
-        calibration = read_checkpoint(ckpt).get("calibration")
-        return cls(spec, net, device=dev, name=str(ckpt), calibration=calibration, **kw)  # the path as given
+        stored = read_checkpoint(ckpt)
+        return cls(spec, net, device=dev, name=str(ckpt), calibration=stored.get("calibration"),
+                   label_tape_mm=checkpoint_tape_mm(stored.get("data_config") or {}), **kw)  # the path as given
 
     def peaks(self, heat: torch.Tensor, geom: Letterbox, shape: tuple[int, int] | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -422,8 +449,9 @@ class CornerDetector:
             if np.isfinite(a) and xyz is not None and normal is not None:
                 vec = approach_vector(float(a), frame_rc, xyz, normal, self.intrinsics)
                 a3 = None if vec is None else tuple(float(x) for x in vec)
+            tip, grasp = grasp_points(xyz, a3, self.label_inset_m, self.grasp_inset_m)
             out.append(Corner(float(v), crop_rc, frame_rc, z, xyz, None if self.calibration is None else float(p),
-                              float(a) if np.isfinite(a) else None, a3))
+                              float(a) if np.isfinite(a) else None, a3, tip, grasp))
         return out, None if normal is None else tuple(float(v) for v in normal)
 
     def detect(self, depth_m: np.ndarray, rgb: np.ndarray | None = None) -> Detection:

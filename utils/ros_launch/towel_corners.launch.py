@@ -1,7 +1,7 @@
 """ROS 2: the towel corner detector on an Xtion's topics (openni2_camera), publishing grasp points.
 
     ros2 launch utils/ros_launch/towel_corners.launch.py [ckpt:=PATH] [camera:=camera] [python:=python3] [crop:=none]
-        [average:=N] [average_reset_mm:=MM] [average_reset_frac:=F]
+        [average:=N] [average_reset_mm:=MM] [average_reset_frac:=F] [grasp_inset:=MM]
 
 The ROS 2 openni2_camera driver (``ros2 launch openni2_camera camera_only.launch.py``, with
 ``depth_registration: true``) publishes the registered depth on ``/camera/depth/image_raw`` and its
@@ -32,12 +32,13 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("average", default_value=""),
         DeclareLaunchArgument("average_reset_mm", default_value=""),
         DeclareLaunchArgument("average_reset_frac", default_value=""),
+        DeclareLaunchArgument("grasp_inset", default_value=""),
         ExecuteProcess(
             cmd=[arg("python"), str(ROOT / "realtime.py"), "--ckpt", arg("ckpt"), "--source", "ros", "--publish",
                  "--display", "off", "--jsonl", "/dev/null",
                  "--depth_topic", ["/", camera, "/depth/image_raw"], "--rgb_topic", ["/", camera, "/rgb/image_raw"],
                  "--threshold", arg("threshold"), ["--crop=", arg("crop")], ["--average=", arg("average")],
                  ["--average_reset_mm=", arg("average_reset_mm")],
-                 ["--average_reset_frac=", arg("average_reset_frac")]],
+                 ["--average_reset_frac=", arg("average_reset_frac")], ["--grasp_inset=", arg("grasp_inset")]],
             output="screen", sigterm_timeout="2", sigkill_timeout="2"),
     ])

@@ -530,3 +530,33 @@ def test_latency_log_summary_line():
         log.add({"preprocess": 0.001 * k, "network": 0.01, "peaks": 0.002})
     line = log.summary(wall_s=2.0)
     assert SUMMARY.match(line) and line.endswith("2.0 fps") and "network p50 10.0 ms" in line
+
+
+def test_grasp_points_go_out_to_the_tip_and_back_in_by_the_inset():
+    from utils.live.inference import grasp_points
+
+    xyz, d = (0.1, 0.2, 1.0), (0.6, 0.8, 0.0)  # a unit approach direction on the table
+    tip, grasp = grasp_points(xyz, d, 0.02, 0.005)
+    np.testing.assert_allclose(tip, (0.112, 0.216, 1.0))
+    np.testing.assert_allclose(grasp, (0.109, 0.212, 1.0))
+    tip, grasp = grasp_points(xyz, d, 0.02, 0.02)
+    assert grasp == xyz  # the default inset: the detected point itself, exactly
+    assert grasp_points(xyz, None, 0.02, 0.0) == (None, xyz)  # no direction: no tip, the point as detected
+    assert grasp_points(None, d, 0.02, 0.0) == (None, None)
+
+
+def test_a_tip_model_puts_its_default_grasp_points_a_25_mm_tape_inside(tiny_ckpt, tmp_path):
+    import torch
+
+    from utils.live.inference import CornerDetector
+
+    ck = torch.load(tiny_ckpt, weights_only=True)
+    det = CornerDetector.from_checkpoint(tiny_ckpt)
+    assert det.label_inset_m == det.grasp_inset_m == pytest.approx(0.025 / np.sqrt(2))
+    ck["data_config"] = {**ck["data_config"], "target": "tip"}
+    path = tmp_path / "tip.pth"
+    torch.save(ck, path)
+    det = CornerDetector.from_checkpoint(path)  # the report's geometry: a 25 mm tape's centroid inside the tip
+    assert det.label_inset_m == 0.0 and det.grasp_inset_m == pytest.approx(0.025 / np.sqrt(2))
+    det = CornerDetector.from_checkpoint(path, grasp_inset_mm=4.0)
+    assert det.label_inset_m == 0.0 and det.grasp_inset_m == pytest.approx(0.004)
