@@ -70,6 +70,11 @@ class Corner:
     tip_xyz: tuple[float, float, float] | None = None
     grasp_xyz: tuple[float, float, float] | None = None
 
+    @property
+    def grasp_point(self) -> tuple[float, float, float] | None:
+        """Where to grasp: ``grasp_xyz``, or the detected point where none was set."""
+        return self.grasp_xyz if self.grasp_xyz is not None else self.xyz_m
+
     def as_dict(self) -> dict:
         r = _round_to
         return {"score": r(self.score, 4), "crop_rc": [r(v, 2) for v in self.crop_rc],

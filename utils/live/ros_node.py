@@ -223,10 +223,10 @@ class DetectionPublisher:
         msg = g.PoseArray()
         msg.header = header
         for c in det.corners:
-            if c.grasp_xyz is None:
+            if c.grasp_point is None:
                 continue  # no depth reading around the corner: no 3-D grasp point (the JSON has its pixels)
             p = g.Pose()
-            p.position.x, p.position.y, p.position.z = (float(v) for v in c.grasp_xyz)  # --grasp_inset's point
+            p.position.x, p.position.y, p.position.z = (float(v) for v in c.grasp_point)  # --grasp_inset's point
             q = grasp_orientation(c.approach_xyz, det.table_normal)
             p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = q
             msg.poses.append(p)
@@ -241,14 +241,14 @@ class DetectionPublisher:
         out.markers.append(clear)
         life = self.client.duration(MARKER_LIFETIME_S)
         for rank, c in enumerate(det.corners):
-            if c.grasp_xyz is None:
+            if c.grasp_point is None:
                 continue
             colour = RANK_COLOURS[rank] if rank < len(RANK_COLOURS) else (1.0, 1.0, 1.0)
             for kind in (M.SPHERE, M.TEXT_VIEW_FACING):
                 mk = M()
                 mk.header, mk.ns, mk.action, mk.lifetime = header, "towel_corners", M.ADD, life
                 mk.type, mk.id = kind, 2 * rank + (kind == M.TEXT_VIEW_FACING)
-                mk.pose.position.x, mk.pose.position.y, mk.pose.position.z = (float(x) for x in c.grasp_xyz)
+                mk.pose.position.x, mk.pose.position.y, mk.pose.position.z = (float(x) for x in c.grasp_point)
                 mk.pose.orientation.w = 1.0
                 mk.color.r, mk.color.g, mk.color.b, mk.color.a = (*colour, 1.0)
                 if kind == M.SPHERE:
@@ -263,9 +263,9 @@ class DetectionPublisher:
                 mk.header, mk.ns, mk.action, mk.lifetime = header, "towel_corners", M.ADD, life
                 mk.type, mk.id = M.ARROW, 1000 + rank
                 tail, head = g.Point(), g.Point()
-                start = [x + ARROW_M * d for x, d in zip(c.grasp_xyz, c.approach_xyz)]
+                start = [x + ARROW_M * d for x, d in zip(c.grasp_point, c.approach_xyz)]
                 tail.x, tail.y, tail.z = (float(v) for v in start)
-                head.x, head.y, head.z = (float(v) for v in c.grasp_xyz)
+                head.x, head.y, head.z = (float(v) for v in c.grasp_point)
                 mk.points = [tail, head]
                 mk.pose.orientation.w = 1.0
                 mk.scale.x, mk.scale.y, mk.scale.z = SPHERE_M / 3, SPHERE_M / 1.5, SPHERE_M
