@@ -91,8 +91,13 @@ def test_the_approach_tool_writes_rows_and_the_default_split(towels, tmp_path):
     data = towels.parent
     out = tmp_path / "out"
     assert approach.main(["--rows", "clutter=on", "--num", "2", "--cache", str(tmp_path / "rows"), "--data_dir",
-                          str(data), "--out", str(out)]) == 0
+                          str(data), "--out", str(out), "--tape_num", "3"]) == 0
     res = json.loads((out / "approach.json").read_text())
+    # the tape rows: labels at 8-12 mm and 35-45 mm tapes, scored as found and with the tape declared
+    assert [t["row"] for t in res["tapes"]] == ["tape=8-12mm", "tape=35-45mm"]
+    for t in res["tapes"]:
+        assert t["as_found"]["images"] == t["declared"]["images"] == 3
+    assert "| tapes 8-12 mm | 3 |" in (out / "approach.md").read_text()
     assert [r["row"] for r in res["rows"]] == ["clutter=on"] and res["default_split"]["images"] == 8
     direct = approach_summary(_errors(towels))
     assert res["default_split"]["approach_median_deg"] == pytest.approx(direct["approach_median_deg"], nan_ok=True)
