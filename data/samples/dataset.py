@@ -21,6 +21,7 @@ from data.files.errors import DatasetError
 from data.files.images import read_depth, read_rgb
 from data.files.labels import read_corners_csv
 from data.files.layout import SampleFiles, list_samples
+from data.files.meta import frame_fx
 from data.files.opencv import cv2
 from data.files.sidecar import read_approach, read_tips
 from data.samples import transforms as T
@@ -109,6 +110,7 @@ class CornerDataset(Dataset):
     def __init__(self, split_dir: str | os.PathLike, cfg: DataConfig, max_samples: int = 0,
                  skip_bad: bool = False):
         self.split_dir = Path(split_dir)
+        self.frame_fx = frame_fx(self.split_dir)  # a generated dataset's cameras (meta.json); {} for others
         self.cfg = cfg
         self.files = list_samples(split_dir)
         if max_samples:
@@ -190,6 +192,8 @@ class CornerDataset(Dataset):
         depth = read_depth(f.depth, self.cfg.crop) if self.cfg.depth else None
         rgb = None if self.cfg.depth else read_rgb(f.rgb, self.cfg.crop)
         names, corners = read_corners_csv(f.csv, shape=(depth if depth is not None else rgb).shape[:2])
+        if self.cfg.target == "tip":  # here, so that verify() and --skip_bad meet a missing tip too
+            corners = tips_of(f.csv, names, corners)
         return depth, rgb, corners, names
 
     def _load_files(self, f: SampleFiles) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -205,8 +209,6 @@ class CornerDataset(Dataset):
         cfg = self.cfg
         f = self.files[idx]
         depth, rgb, corners, names = self._read_named(f)
-        if cfg.target == "tip":
-            corners = tips_of(f.csv, names, corners)
         aug = None
         if cfg.augment:
             rng = np.random.default_rng([cfg.seed, self.epoch, idx])
@@ -221,6 +223,7 @@ class CornerDataset(Dataset):
         approach = read_approach(f.csv, names) if not cfg.augment else np.full(len(corners), np.nan)
         return {
             "z_m": scene_depth(depth),
+            "fx": self.frame_fx.get(f.name, float("nan")),
             "image": p.x,
             "target": torch.from_numpy(target)[None],
             "corners": torch.from_numpy(corners.astype(np.float32)),
@@ -247,6 +250,7 @@ def collate(batch: list[dict]) -> dict:
         "geom": torch.stack([b["geom"] for b in batch]),
         "index": torch.tensor([b["index"] for b in batch]),
         "z_m": torch.tensor([float(b.get("z_m", float("nan"))) for b in batch], dtype=torch.float64),
+        "fx": torch.tensor([float(b.get("fx", float("nan"))) for b in batch], dtype=torch.float64),
     }
 
 

@@ -17,18 +17,15 @@ import math
 import numpy as np
 
 CENTROID_INSET = 1.0 / math.sqrt(2.0)  # a square tape's centroid from the tip, in tape sides, on a right angle
-# The labels every shipped model learned: the generators' tapes are 20-30 mm squares (data/synthetic generate.py
-# and wide.py ``tape_range``); a checkpoint that learned others says so in its data_config's ``tape_mm``.
+# The labels every shipped model learned, and the report's: 20-30 mm square tapes (data/synthetic generate.py and
+# wide.py ``tape_range``); also what a dataset whose tapes nothing records is taken to have.
 LABEL_TAPE_MM = 25.0
 
 
 def checkpoint_tape_mm(data_config: dict) -> float:
-    """The tape side (mm) of the labels a checkpoint was trained on (0: the cloth's tip itself, ``--target
-    tip``)."""
-    if (data_config or {}).get("target") == "tip":
-        return 0.0
-    v = (data_config or {}).get("tape_mm")
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else LABEL_TAPE_MM
+    """The tape side (mm) of the labels a checkpoint was trained on: 0 for the cloth's tip itself (``--target
+    tip``), else the generators' tapes."""
+    return 0.0 if (data_config or {}).get("target") == "tip" else LABEL_TAPE_MM
 
 
 def tape_shift_mm(model_tape_mm: float, data_tape_mm: float) -> float:

@@ -322,8 +322,8 @@ def grasp_points(xyz, approach_xyz, label_inset_m: float, grasp_inset_m: float):
     then back in by the grasp inset (metres on the table); (None, the point) without a direction."""
     if xyz is None:
         return None, None
-    if approach_xyz is None:
-        return None, tuple(float(v) for v in xyz)
+    if approach_xyz is None:  # nowhere to move along; a model of the tips found the tip itself
+        return (tuple(float(v) for v in xyz) if label_inset_m == 0 else None), tuple(float(v) for v in xyz)
     tip = tuple(float(x + label_inset_m * d) for x, d in zip(xyz, approach_xyz))
     if grasp_inset_m == label_inset_m:  # the detected point itself, bit for bit
         return tip, tuple(float(v) for v in xyz)

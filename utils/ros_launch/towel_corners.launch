@@ -7,7 +7,7 @@
   ... crop:=none               the whole frame instead of the checkpoint's crop box (or crop:=TOP,LEFT,H,W)
   ... average:=4               a still scene: the median of the last 4 depth frames (average_reset_mm:=,
                                average_reset_frac:= when it restarts; docs/realtime.md, Averaging a still scene)
-  ... grasp_inset:=0            grasp poses at the cloth's tips (mm inside them; default: where the labels lie)
+  ... grasp_inset:=0            grasp poses at the cloth's tips (mm inside them; default 17.7, a 25 mm tape's centroid)
   ... python:=/path/to/venv/bin/python   the Python that has the project's requirements
 -->
 <launch>
@@ -22,7 +22,7 @@
   <arg name="average" default="" doc="frames whose per-pixel depth median the detector runs on (default: realtime.py's, 1 = off)" />
   <arg name="average_reset_mm" default="" doc="a pixel moved when it differs from the median by more than this, mm (default: realtime.py's)" />
   <arg name="average_reset_frac" default="" doc="the window restarts when more than this fraction of pixels moved (default: realtime.py's)" />
-  <arg name="grasp_inset" default="" doc="grasp points this far inside the cloth's tip, mm (default: realtime.py's, where the checkpoint's labels lie)" />
+  <arg name="grasp_inset" default="" doc="grasp points this far inside the cloth's tip, mm (default: realtime.py's, where a 25 mm tape's centroid lies)" />
   <arg name="extra" default="" doc="more realtime.py flags, e.g. '--compile' or '--rgb_topic none'" />
 
   <include if="$(arg start_camera)" file="$(find openni2_launch)/launch/openni2.launch">

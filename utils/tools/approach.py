@@ -27,10 +27,10 @@ DEFAULT_CACHE = ROOT / ".cache" / "adapt" / "bench"  # the rows utils.tools.adap
 DEFAULT_OUT = ROOT / "results" / "approach"
 
 
-def row_figures(evaluator, folder: Path, names: list[str] | None) -> dict:
+def row_figures(evaluator, folder: Path, names: list[str] | None, move_peaks: bool = True) -> dict:
     from utils.tools.generalization import run_folder
 
-    res = run_folder(evaluator, folder, names)
+    res = run_folder(evaluator, folder, names, move_peaks=move_peaks)
     return {**approach_summary(res.approach_errors, res.approach_offsets), "recall": res.summary["recall"],
             "precision1": res.summary["precision1"], "images": res.summary["images"]}
 
@@ -49,16 +49,8 @@ def tape_rows():
 def tape_figures(evaluator, folder: Path) -> dict:
     """A tape row scored twice: the peaks where the checkpoint puts them, and moved for the row's declared tape
     (its meta.json's tape_range)."""
-    cfg = evaluator.cfg
-    saved = cfg.eval.tape_size
-    try:
-        cfg.set("tape_size", evaluator.model_tape_mm or saved)  # the checkpoint's own tape: nothing moves
-        as_found = row_figures(evaluator, folder, None)
-        cfg.set("tape_size", 0.0)  # the dataset's own
-        declared = row_figures(evaluator, folder, None)
-    finally:
-        cfg.set("tape_size", saved)
-    return {"as_found": as_found, "declared": declared}
+    return {"as_found": row_figures(evaluator, folder, None, move_peaks=False),
+            "declared": row_figures(evaluator, folder, None)}
 
 
 def main(argv: list[str] | None = None) -> int:

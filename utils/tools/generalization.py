@@ -375,16 +375,17 @@ def load_column(label: str, path: str, device: str, precision: str, batch_size: 
     return col
 
 
-def run_folder(evaluator, folder: Path, names: list[str] | None = None, max_samples: int = 0, desc: str = "eval"):
+def run_folder(evaluator, folder: Path, names: list[str] | None = None, max_samples: int = 0, desc: str = "eval",
+               move_peaks: bool = True):
     """An evaluator's pass over one folder (its ``EvalResult``): ``names`` only these samples (stems),
-    ``max_samples`` only the first so many."""
+    ``max_samples`` only the first so many; ``move_peaks`` False: no tape shift (``Evaluator.run``)."""
     ds = evaluator.dataset(folder)
     if names is not None:
         keep = set(names)
         ds.files = [f for f in ds.files if f.name in keep]
     if max_samples:
         ds.files = ds.files[:max_samples]
-    return evaluator.run(ds, show_progress=False, desc=desc)
+    return evaluator.run(ds, show_progress=False, desc=desc, move_peaks=move_peaks)
 
 
 def evaluate_folder(col: Column, folder: Path, max_samples: int = 0, names: list[str] | None = None) -> dict:

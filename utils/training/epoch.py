@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -11,13 +12,14 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from data.files.camera import XTION_INTRINSICS
+from data.files.meta import label_tape_mm
 from data.samples.angles import angle_difference_deg
 from data.samples.letterbox import Letterbox
 from data.samples.preprocess import HEIGHT_NORMS, HEIGHT_RANGE_M
 from utils.heatmaps.approach import APPROACH_RADIUS, MIN_HEIGHT_M, approach_angles
 from utils.heatmaps.peaks import MIN_DISTANCE, PEAK_THRESHOLD, find_peaks_torch
 from utils.heatmaps.subpixel import refine_peaks
-from utils.heatmaps.tip import mm_to_px, move_outward, offsets_along
+from utils.heatmaps.tip import LABEL_TAPE_MM, mm_to_px, move_outward, offsets_along, tape_shift_mm
 from utils.metrics.report import MATCH_PX, ImageScore, match_pairs, score_image, summarize
 from utils.runtime import autocast
 
@@ -32,7 +34,7 @@ class EvalSettings:
     # peaks move this far outward (mm on the table) along their approach direction before they are scored: the
     # checkpoint's label inset minus the evaluated labels' (utils/heatmaps/tip.py); 0 leaves them as found
     tape_shift_mm: float = 0.0
-    fx: float = XTION_INTRINSICS[0]  # px: the evaluated frames' focal length, for tape_shift_mm
+    fx: float = XTION_INTRINSICS[0]  # px: the evaluated frames' focal length where their meta.json gives none
 
     @classmethod
     def of(cls, cfg) -> EvalSettings:
@@ -99,14 +101,33 @@ def approach_errors(x: torch.Tensor, batch: dict, peaks: list, ev: EvalSettings)
     return errors, offsets
 
 
+def data_tape_mm(ds, tape_size: float = 0.0) -> float:
+    """The tape side (mm) of a dataset's labels: ``tape_size`` (``--tape_size``) if given, else its meta.json's
+    ``tape_range`` (a generated dataset), else the report's 20-30 mm tapes (data/files/meta.py)."""
+    if tape_size > 0:
+        return float(tape_size)
+    found = label_tape_mm(Path(ds.split_dir))
+    return LABEL_TAPE_MM if found is None else found
+
+
+def dataset_settings(ev: EvalSettings, ds, model_tape_mm: float, tape_size: float = 0.0) -> EvalSettings:
+    """``ev`` for one dataset: its peaks move by the difference between the checkpoint's label inset and the
+    dataset's (:func:`utils.heatmaps.tip.tape_shift_mm`), in pixels at each frame's own focal length where its
+    meta.json records one (else ``ev.fx``)."""
+    return replace(ev, tape_shift_mm=round(tape_shift_mm(model_tape_mm, data_tape_mm(ds, tape_size)), 6))
+
+
 def shift_peaks(x: torch.Tensor, batch: dict, peaks: list, ev: EvalSettings) -> list:
     """Each image's peaks moved ``ev.tape_shift_mm`` outward along their estimated approach directions, in
-    pixels at the frame's median depth (peaks without a direction, or frames without depth, stay)."""
+    pixels at the frame's median depth and focal length (peaks without a direction, or frames without depth,
+    stay)."""
     height = x[:, 0].float().cpu().numpy()
+    fxs = batch.get("fx")
     out = []
     for i, (pk, val) in enumerate(peaks):
         pk = np.asarray(pk, dtype=np.float64).reshape(-1, 2)
-        dist = mm_to_px(ev.tape_shift_mm, float(batch["z_m"][i]), ev.fx) if "z_m" in batch else float("nan")
+        fx = float(fxs[i]) if fxs is not None and math.isfinite(float(fxs[i])) else ev.fx
+        dist = mm_to_px(ev.tape_shift_mm, float(batch["z_m"][i]), fx) if "z_m" in batch else float("nan")
         if len(pk) and math.isfinite(dist):
             ang = estimated_approach(height[i], pk, Letterbox.from_array(batch["geom"][i].tolist()))
             pk = move_outward(pk, ang, dist)

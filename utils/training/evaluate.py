@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -14,12 +13,12 @@ from data.files.errors import DatasetError, UserError
 from data.samples.dataset import CornerDataset
 from utils.builders import data_config, load_for_inference, make_dataset, make_loader
 from utils.config import DATA_KEYS, MODEL_KEYS, Config, validate_config
-from utils.heatmaps.tip import LABEL_TAPE_MM, checkpoint_tape_mm, tape_shift_mm
+from utils.heatmaps.tip import LABEL_TAPE_MM, checkpoint_tape_mm
 from utils.metrics.calibration import approach_summary, calibration_summary, format_grasp_line
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line
 from utils.runtime import emulated_bf16_warning, memory_format, pick_device, resolve_precision
-from utils.training.epoch import EvalResult, EvalSettings, evaluate
+from utils.training.epoch import EvalResult, EvalSettings, data_tape_mm, dataset_settings, evaluate
 from utils.visualize import heatmap_to_image_frame, output_panel
 
 
@@ -75,43 +74,20 @@ class Evaluator:
         """A folder in the report's layout (imageN.csv with imageN.tif), read as the checkpoint was trained."""
         return CornerDataset(folder, data_config(self.cfg, train=False))
 
-    def data_tape_mm(self, ds: CornerDataset) -> float | None:
-        """The tape side (mm) of a dataset's labels: ``--tape_size``, else its meta.json's ``tape_range`` (a
-        generated dataset), else None (unknown: peaks stay where the checkpoint puts them)."""
-        if self.cfg.eval.tape_size > 0:
-            return float(self.cfg.eval.tape_size)
-        return dataset_tape_mm(Path(ds.split_dir))
+    def data_tape_mm(self, ds: CornerDataset) -> float:
+        """The tape side (mm) of a dataset's labels (:func:`utils.training.epoch.data_tape_mm`)."""
+        return data_tape_mm(ds, self.cfg.eval.tape_size)
 
     def settings_for(self, ds: CornerDataset) -> EvalSettings:
-        tape = self.data_tape_mm(ds)
-        shift = 0.0 if tape is None else tape_shift_mm(self.model_tape_mm, tape)
-        return replace(self.ev, tape_shift_mm=round(shift, 6))
+        return dataset_settings(self.ev, ds, self.model_tape_mm, self.cfg.eval.tape_size)
 
     def run(self, ds: CornerDataset, keep_heatmaps: bool = False, show_progress: bool = True,
-            desc: str = "val") -> EvalResult:
+            desc: str = "val", move_peaks: bool = True) -> EvalResult:
+        """``move_peaks`` False: the peaks where the network puts them, whatever the tapes (no tape shift)."""
         loader = make_loader(ds, self.cfg, shuffle=False, device=self.device)
-        return evaluate(self.model, loader, self.device, self.precision, self.cfg.train.stack_loss,
-                        self.settings_for(ds), keep_heatmaps=keep_heatmaps, show_progress=show_progress,
-                        mem_format=self.mem, desc=desc)
-
-
-def dataset_tape_mm(split_dir: Path) -> float | None:
-    """The centre of the tape sides (``tape_range``, metres; the wide profile's own when the dataset was generated
-    with it) recorded in the meta.json beside a split folder, in mm; None without one."""
-    meta = Path(split_dir).parent / "meta.json"
-    try:
-        params = json.loads(meta.read_text()).get("params", {})
-        rng = params.get("tape_range")
-        if params.get("profile") == "wide":
-            from data.synthetic.wide import WideParams
-
-            rng = (params.get("wide") or {}).get("tape_range", list(WideParams().tape_range))
-    except (OSError, ValueError, AttributeError):
-        return None
-    if (isinstance(rng, list) and len(rng) == 2 and all(isinstance(v, (int, float)) for v in rng)
-            and min(rng) >= 0):
-        return 500.0 * (float(rng[0]) + float(rng[1]))
-    return None
+        ev = self.settings_for(ds) if move_peaks else replace(self.ev, tape_shift_mm=0.0)
+        return evaluate(self.model, loader, self.device, self.precision, self.cfg.train.stack_loss, ev,
+                        keep_heatmaps=keep_heatmaps, show_progress=show_progress, mem_format=self.mem, desc=desc)
 
 
 def load_evaluator(cfg: Config, given: set[str]) -> Evaluator:
@@ -139,6 +115,10 @@ def run_evaluation(cfg: Config, given: set[str], show_progress: bool = True) -> 
     for split in splits:
         ds = make_dataset(cfg, split, train=False)
         res = evaluator.run(ds, keep_heatmaps=cfg.eval.save_imgs, show_progress=show_progress, desc=split)
+        if cfg.eval.tape_size > 0 and not evaluator.ev.approach:
+            print(f"warning: --tape_size {cfg.eval.tape_size:g} moves peaks along approach directions, which "
+                  f"{cfg.run.ckpt} cannot read (its input has no height channel: --depth_norm plane or height); "
+                  f"the peaks stay where they are", file=sys.stderr)
         shift = evaluator.settings_for(ds).tape_shift_mm if evaluator.ev.approach else 0.0
         moved = (f", labels at {evaluator.data_tape_mm(ds):g} mm tapes: peaks moved {abs(shift):.1f} mm "
                  f"{'outward' if shift > 0 else 'inward'}") if shift else ""

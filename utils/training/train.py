@@ -29,11 +29,12 @@ from utils.builders import (
 )
 from utils.checkpoint import CheckpointError, load_model_state, read_checkpoint, save_checkpoint
 from utils.config import Config, ConfigError
+from utils.heatmaps.tip import checkpoint_tape_mm
 from utils.metrics.f1 import f1_at, format_f1_line
 from utils.metrics.report import format_report_line, precisions
 from utils.runtime import emulated_bf16_warning, memory_format, needs_grad_scaler, pick_device, resolve_precision
 from utils.training import distributed as ddp
-from utils.training.epoch import EvalSettings, evaluate, train_one_epoch
+from utils.training.epoch import EvalSettings, dataset_settings, evaluate, train_one_epoch
 from utils.training.sampling import EpochSubsetSampler
 
 
@@ -339,7 +340,9 @@ def fit(cfg: Config, given: set[str], keep_ckpts: int = 5, show_progress: bool =
     if not cfg.data.skip_bad and start < cfg.train.num_epochs:
         # (--skip_bad read every sample already) a broken validation file fails now, not after an epoch
         val_ds.verify(progress=show_progress and len(val_ds) > 200, desc="checking")
-    ev = EvalSettings.of(cfg)
+    # a --target tip model's peaks are scored against the labels: moved in by the tapes' inset, as evaluation does
+    ev = dataset_settings(EvalSettings.of(cfg), val_ds, checkpoint_tape_mm({"target": cfg.data.target}),
+                          cfg.eval.tape_size)
     # `net` trains (DDP when several processes); `model` is the bare module that is saved and evaluated
     net = ddp.wrap_model(model, dctx, device)
     writer = CheckpointWriter(cfg.train.ckpt_dir, keep_ckpts)

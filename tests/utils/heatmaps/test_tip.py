@@ -60,9 +60,8 @@ def test_offsets_along_are_signed_outward():
 
 
 def test_a_checkpoint_without_a_tape_learned_the_generators():
-    assert checkpoint_tape_mm({}) == LABEL_TAPE_MM == 25.0
-    assert checkpoint_tape_mm({"tape_mm": 0}) == 0.0  # a model of the tips
-    assert checkpoint_tape_mm({"tape_mm": 12.5}) == 12.5
+    assert checkpoint_tape_mm({}) == checkpoint_tape_mm({"target": "label"}) == LABEL_TAPE_MM == 25.0
+    assert checkpoint_tape_mm({"target": "tip"}) == 0.0  # a model of the tips
 
 
 def test_the_label_tape_is_the_centre_of_the_generators_tapes():

@@ -542,6 +542,7 @@ def test_grasp_points_go_out_to_the_tip_and_back_in_by_the_inset():
     tip, grasp = grasp_points(xyz, d, 0.02, 0.02)
     assert grasp == xyz  # the default inset: the detected point itself, exactly
     assert grasp_points(xyz, None, 0.02, 0.0) == (None, xyz)  # no direction: no tip, the point as detected
+    assert grasp_points(xyz, None, 0.0, 0.01) == (xyz, xyz)  # a model of the tips found the tip itself
     assert grasp_points(None, d, 0.02, 0.0) == (None, None)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from data.synthetic.generate import GenParams, generate
 from utils.metrics.calibration import approach_summary, format_grasp_line
@@ -111,8 +112,9 @@ def test_the_line_gives_the_peaks_offset_along_the_approach():
     assert ", peaks 1.5 px outside" in format_grasp_line(approach_summary([5.0], [1.5]), {"ece": 0.0, "ece_peaks": 0})
 
 
-def test_a_datasets_tape_size_comes_from_its_meta(tmp_path):
-    from utils.training.evaluate import dataset_tape_mm
+def test_a_datasets_tape_size_and_cameras_come_from_its_meta(tmp_path):
+    from data.files.meta import frame_fx
+    from data.files.meta import label_tape_mm as dataset_tape_mm
 
     def meta(params) -> Path:
         d = tmp_path / str(len(list(tmp_path.iterdir())))
@@ -126,6 +128,13 @@ def test_a_datasets_tape_size_comes_from_its_meta(tmp_path):
     assert dataset_tape_mm(meta({"profile": "wide", "tape_range": [0.5, 0.5], "wide": {}})) == pytest.approx(25.0)
     assert dataset_tape_mm(meta({"profile": "report"})) is None
     assert dataset_tape_mm(tmp_path / "nowhere" / "val_dataset") is None
+    d = tmp_path / "cams"
+    (d / "val_dataset").mkdir(parents=True)
+    (d / "meta.json").write_text(json.dumps({"samples": [
+        {"index": 3, "split": "val", "camera": {"fx": 400.0}}, {"index": 4, "split": "train", "camera": {"fx": 500.0}},
+        {"index": 5, "split": "val", "camera": {}}]}))
+    assert frame_fx(d / "val_dataset") == {"image3": 400.0} and frame_fx(d / "train_dataset") == {"image4": 500.0}
+    assert frame_fx(tmp_path / "nowhere" / "val_dataset") == {}
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +162,30 @@ def test_declaring_the_labels_tape_moves_the_peaks_onto_them(small_tapes):
     assert before < -2.0 and abs(after) < abs(before) - 1.5
     # each peak moved by the shift in pixels at its frame's depth, or not at all where no direction was read
     z = np.array([ds[i]["z_m"] for i in range(len(ds))])
+    assert all(ds[i]["fx"] == 570.3422 for i in range(len(ds)))  # each frame's camera, from the meta.json
     for i, ((a, _), (b, _)) in enumerate(zip(found.peaks, moved.peaks)):
         d = np.hypot(*(np.asarray(b) - np.asarray(a)).T)
         want = mm_to_px(tape_shift_mm(25.0, 10.0), z[i], 570.3422)
         assert np.all(np.isclose(d, want, atol=1e-6) | (d == 0)) and (d > 0).any()
+    # the approach tool's two columns are these two passes
+    from utils.tools.approach import tape_figures
+
+    figs = tape_figures(ev, small_tapes)
+    assert figs["as_found"]["approach_offset_px"] == pytest.approx(before)
+    assert figs["declared"]["approach_offset_px"] == pytest.approx(after)
+
+
+def test_each_frame_moves_by_its_own_focal_length(tmp_path):
+    # two frames alike but for the camera's fx in the meta.json: the move in pixels scales with it
+    from utils.training.epoch import EvalSettings, shift_peaks
+
+    x = torch.zeros(2, 3, 64, 64)
+    x[:, 0, :, :32] = 1.0  # cloth on the left half: the outward direction at the edge points right (+column)
+    geom = torch.tensor([[1.0, 0.0, 0.0, 64.0]] * 2, dtype=torch.float64)  # scale 1, no offset, input 64
+    batch = {"geom": geom, "z_m": torch.tensor([1.0, 1.0], dtype=torch.float64),
+             "fx": torch.tensor([500.0, float("nan")], dtype=torch.float64)}
+    peaks = [(np.array([[32.0, 32.0]]), np.array([1.0]))] * 2
+    ev = EvalSettings(approach=True, tape_shift_mm=10.0, fx=250.0)
+    (a, _), (b, _) = shift_peaks(x, batch, peaks, ev)
+    np.testing.assert_allclose(a, [[32.0, 37.0]], atol=1e-6)  # 10 mm at 1 m, fx 500: 5 px
+    np.testing.assert_allclose(b, [[32.0, 34.5]], atol=1e-6)  # no fx recorded: --fx's 250 px

@@ -1,0 +1,52 @@
+"""What a generated dataset's meta.json says about its frames beyond the report's files: the tapes its labels
+are the centroids of, and each frame's camera. A dataset without meta.json (captured, converted) says nothing."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+SPLITS = {"train_dataset": "train", "val_dataset": "val"}
+
+
+def _read(split_dir: Path) -> dict:
+    try:
+        meta = json.loads((Path(split_dir).parent / "meta.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def label_tape_mm(split_dir: Path) -> float | None:
+    """The centre of the tape sides (``tape_range``, metres; the wide profile's own when the dataset was generated
+    with it) in the meta.json beside a split folder, in mm; None without one."""
+    params = _read(split_dir).get("params")
+    if not isinstance(params, dict):
+        return None
+    rng = params.get("tape_range")
+    if params.get("profile") == "wide":
+        from data.synthetic.wide import WideParams
+
+        wide = params.get("wide") if isinstance(params.get("wide"), dict) else {}
+        rng = wide.get("tape_range", list(WideParams().tape_range))
+    if (isinstance(rng, list) and len(rng) == 2 and all(isinstance(v, (int, float)) for v in rng)
+            and min(rng) >= 0):
+        return 500.0 * (float(rng[0]) + float(rng[1]))
+    return None
+
+
+def frame_fx(split_dir: Path) -> dict[str, float]:
+    """Each frame's focal length (px at 640x480) by sample name (``imageN``), for the frames of this split that
+    the meta.json records a camera for."""
+    split = SPLITS.get(Path(split_dir).name)
+    out = {}
+    for s in _read(split_dir).get("samples") or []:
+        try:
+            if split is not None and s.get("split", split) != split:
+                continue
+            fx = float(s["camera"]["fx"])
+            if fx > 0:
+                out[f"image{int(s['index'])}"] = fx
+        except (KeyError, TypeError, ValueError, AttributeError):
+            continue
+    return out
