@@ -162,7 +162,9 @@ def test_injected_heatmap_gives_expected_pixels_depth_and_points():
         assert got["xyz_m"] == pytest.approx([(fr[1] - 320) * z / 500, (fr[0] - 240) * z / 510, z], abs=1e-4)
         assert got["xyz_m"][2] == got["depth_m"]
     assert cs[2]["depth_m"] is None and cs[2]["xyz_m"] is None
-    assert set(cs[0]) == {"score", "crop_rc", "frame_rc", "depth_m", "xyz_m", "p", "approach_deg", "approach_xyz"}
+    assert set(cs[0]) == {"score", "crop_rc", "frame_rc", "depth_m", "xyz_m", "p", "approach_deg", "approach_xyz",
+                       "tip_xyz", "grasp_xyz"}
+    assert cs[0]["grasp_xyz"] == cs[0]["xyz_m"] and cs[0]["tip_xyz"] is None  # dec input: no approach direction
     assert cs[0]["p"] is None  # this checkpoint has no calibration
     # at most max_corners, best first; nothing when the peak is under the threshold
     assert len(CornerDetector(spec, net, threshold=0.1, max_corners=2).detect(depth).corners) == 2
