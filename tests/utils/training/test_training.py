@@ -329,3 +329,30 @@ def test_epoch_samples_trains_on_the_epochs_subsets_and_resumes_identically(tiny
     seen.clear()
     fit(_cfg(data, tmp_path / "c", num_epochs=1, epoch_samples=6), set(), show_progress=False)
     assert seen == []
+
+
+def test_a_run_on_tips_records_them_and_is_scored_against_the_labels(tmp_path, monkeypatch, capsys):
+    from data.synthetic.generate import GenParams, generate
+    from utils.training import train as train_mod
+
+    data = tmp_path / "towels"
+    generate(data, GenParams(num=4, seed=4324, engine="procedural", profile="wide", val_fraction=0.5), progress=False)
+    seen = []
+    real = train_mod.evaluate
+
+    def spy(model, loader, device, precision, stack_loss, ev, **kw):
+        seen.append(ev.tape_shift_mm)
+        return real(model, loader, device, precision, stack_loss, ev, **kw)
+
+    monkeypatch.setattr(train_mod, "evaluate", spy)
+    args = ["--data_dir", str(data), "--num_epochs", "1", "--ckpt_dir", str(tmp_path / "ck"), *TINY,
+            "--depth_norm", "plane", "--target", "tip"]
+    assert cli.main(args) == 0
+    ck = read_checkpoint(tmp_path / "ck" / "best_ckpt" / "model.pth")
+    assert ck["data_config"]["target"] == "tip"
+    # validation moved the tip model's peaks inward onto the 20-30 mm tapes' centroids, as evaluation does
+    assert seen and all(s == pytest.approx(-25.0 / np.sqrt(2), abs=1e-5) for s in seen)
+    capsys.readouterr()
+    assert cli.main(["--train", "False", "--ckpt", str(tmp_path / "ck" / "best_ckpt" / "model.pth"),
+                     "--data_dir", str(data)]) == 0
+    assert "labels at 25 mm tapes: peaks moved 17.7 mm inward" in capsys.readouterr().out
