@@ -18,17 +18,16 @@ def _read(split_dir: Path) -> dict:
 
 
 def label_tape_mm(split_dir: Path) -> float | None:
-    """The centre of the tape sides (``tape_range``, metres; the wide profile's own when the dataset was generated
-    with it) in the meta.json beside a split folder, in mm; None without one."""
+    """The centre of the tape sides (``tape_range``, metres; for the wide profile only an overridden one: its
+    default is the generators' 20-30 mm, utils/heatmaps/tip.py ``LABEL_TAPE_MM``) in the meta.json beside a split
+    folder, in mm; None where it records none."""
     params = _read(split_dir).get("params")
     if not isinstance(params, dict):
         return None
     rng = params.get("tape_range")
-    if params.get("profile") == "wide":
-        from data.synthetic.wide import WideParams
-
+    if params.get("profile") == "wide":  # its own ranges; meta.json records the ones overridden
         wide = params.get("wide") if isinstance(params.get("wide"), dict) else {}
-        rng = wide.get("tape_range", list(WideParams().tape_range))
+        rng = wide.get("tape_range")
     if (isinstance(rng, list) and len(rng) == 2 and all(isinstance(v, (int, float)) for v in rng)
             and min(rng) >= 0):
         return 500.0 * (float(rng[0]) + float(rng[1]))

@@ -125,7 +125,7 @@ def test_a_datasets_tape_size_and_cameras_come_from_its_meta(tmp_path):
     assert dataset_tape_mm(meta({"profile": "report", "tape_range": [0.01, 0.02]})) == pytest.approx(15.0)
     assert dataset_tape_mm(meta({"profile": "wide", "tape_range": [0.02, 0.03],
                                  "wide": {"tape_range": [0.008, 0.012]}})) == pytest.approx(10.0)
-    assert dataset_tape_mm(meta({"profile": "wide", "tape_range": [0.5, 0.5], "wide": {}})) == pytest.approx(25.0)
+    assert dataset_tape_mm(meta({"profile": "wide", "tape_range": [0.5, 0.5], "wide": {}})) is None  # the default
     assert dataset_tape_mm(meta({"profile": "report"})) is None
     assert dataset_tape_mm(tmp_path / "nowhere" / "val_dataset") is None
     d = tmp_path / "cams"
