@@ -222,7 +222,8 @@ class CornerDataset(Dataset):
         # the corners' approach directions (sidecar): crop and letterbox keep angles, augmentation would not
         approach = read_approach(f.csv, names) if not cfg.augment else np.full(len(corners), np.nan)
         return {
-            "z_m": scene_depth(depth),
+            # for the evaluation's tape shift only: a median over the frame kept off the training loader's path
+            "z_m": scene_depth(depth) if not cfg.augment else float("nan"),
             "fx": self.frame_fx.get(f.name, float("nan")),
             "image": p.x,
             "target": torch.from_numpy(target)[None],
