@@ -110,6 +110,17 @@ def expected_calibration_error(p: np.ndarray, y: np.ndarray, bins: int = ECE_BIN
     return float(sum(c / n * abs(mp - fy) for _, mp, fy, c in reliability(p, y, bins)))
 
 
+def ece_floor(p: np.ndarray, draws: int = 200, seed: int = 0, bins: int = ECE_BINS) -> float:
+    """The ECE a perfectly calibrated predictor would still measure on these peaks: the mean over ``draws`` of the
+    error of labels drawn from ``p`` itself. Binning makes the estimate positive on a finite sample (about
+    ``sqrt(p(1-p)/count)`` a bin), so a row's ECE is read against this floor; NaN without peaks."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1)
+    if not len(p):
+        return float("nan")
+    rng = np.random.default_rng(seed)
+    return float(np.mean([expected_calibration_error(p, rng.random(len(p)) < p, bins) for _ in range(draws)]))
+
+
 def calibration_summary(record: dict | None, peaks: Sequence, corners: Sequence) -> dict:
     """The evaluation's calibration figures: ECE of the checkpoint's calibration over every ranked peak of the
     split (``peaks``: per image (peaks, values); ``corners``: per image (K, 2), NaN = invisible)."""

@@ -407,8 +407,12 @@ def bench_throughput(args, rows: list[Row], tmp: Path) -> None:
 
     - old: how the shipped model's rounds trained, ``main.py``'s epoch loop (each batch's peaks scored for the
       training log) on one thread, samples read in the training process;
-    - new: the campaign's (:mod:`utils.tools.campaign`): every core, channels_last, one loader process, no
-      training-batch scoring; both at ``--precision auto`` (bf16 where the CPU has native bf16, else fp32).
+    - threads: the campaign's ``--procs 1`` (:mod:`utils.tools.campaign`): every core as threads of one process,
+      channels_last, one loader process, no training-batch scoring;
+    - procs: the campaign's ``--procs 0``: one process of one thread per core, each reading and augmenting its
+      equal share of every batch, their gradients averaged (:mod:`utils.training.ranks`); at the recipe's batch
+      and at twice it (a larger batch, the issue's last lever: its learning rate is the campaign's to choose);
+    all at ``--precision auto`` (bf16 where the CPU has native bf16, else fp32).
     """
     from torch.utils.data import DataLoader, Subset
 
@@ -421,10 +425,13 @@ def bench_throughput(args, rows: list[Row], tmp: Path) -> None:
 
     n, batch, size, feat = args.throughput_samples, RECIPE["batch"], RECIPE["input"], RECIPE["features"]
     data = tmp / "throughput"
-    generate(data, GenParams(num=n + 2 * batch, seed=0, engine="procedural", profile="wide", val_fraction=0.0),
+    big = 2 * batch  # the larger batch of the "procs batch" case
+    total = 2 * big + -(-n // big) * big  # its two warm-up steps and enough whole steps for n timed samples
+    generate(data, GenParams(num=total, seed=0, engine="procedural", profile="wide", val_fraction=0.0),
              workers=1, progress=False)
-    cfg = Config.of(data_dir=str(data), input_size=size, sigma=10.0, channels="dec", depth_norm="plane",
-                    rotate=180.0, scale_aug=0.3, warp_aug=0.04, noise_aug=0.03, batch_size=batch, workers=0)
+    flags = dict(data_dir=str(data), input_size=size, sigma=10.0, channels="dec", depth_norm="plane", rotate=180.0,
+                 scale_aug=0.3, warp_aug=0.04, noise_aug=0.03, batch_size=batch, workers=0)
+    cfg = Config.of(**flags)
     ds = CornerDataset(data / "train_dataset", data_config(cfg, train=True))
     ds.set_epoch(1)
     device = torch.device("cpu")
@@ -460,22 +467,78 @@ def bench_throughput(args, rows: list[Row], tmp: Path) -> None:
             train_step(model, opt, b, mem, prec)
         return time.perf_counter() - t
 
-    ts: dict[str, list[float]] = {"old": [], "new": []}
+    def procs(global_batch: int) -> float:
+        from utils.training.ranks import Ranks
+
+        spec = {"data": str(data), "cfg": flags, "features": feat, "precision": prec}
+        torch.set_num_threads(1)
+        with Ranks(cores_all, global_batch, _throughput_replica, spec) as group:
+            replica = _throughput_replica(spec)
+            steps = 2 + -(-n // global_batch)
+            for k in range(steps):
+                if k == 2:  # the followers have started and two steps warmed up
+                    t = time.perf_counter()
+                group.step(replica, 0, 1, 1e-4, list(range(k * global_batch, (k + 1) * global_batch)))
+            return (time.perf_counter() - t) * n / ((steps - 2) * global_batch)  # seconds for n samples
+
+    cases = {"old": old, "threads": new}
+    if cores_all > 1 and batch % cores_all == 0 and batch // cores_all >= 2:
+        cases["procs"] = lambda: procs(batch)
+    if cores_all > 1:
+        cases[f"procs batch {2 * batch}"] = lambda: procs(2 * batch)
+    ts: dict[str, list[float]] = {k: [] for k in cases}
     try:
         for _ in range(args.throughput_rounds):
-            ts["old"].append(old())
-            ts["new"].append(new())
+            for k, f in cases.items():
+                ts[k].append(f())
     finally:
         torch.set_num_threads(threads_before)
     rates = {}
-    for k, what in (("old", "the rounds' settings: main.py loop, 1 thread"),
-                    ("new", f"the campaign's: {cores_all} threads, channels_last, loader process")):
+    notes = {"old": "the rounds' settings: main.py loop, 1 thread",
+             "threads": f"campaign --procs 1: {cores_all} threads, channels_last, loader process",
+             "procs": f"campaign --procs 0: {cores_all} processes of 1 thread, each reading its share",
+             f"procs batch {2 * batch}": f"{cores_all} processes of 1 thread at batch {2 * batch} (a larger batch)"}
+    for k in cases:
         m = float(np.median(ts[k]))
         rates[k] = n / m
-        rows.append(Row("training", f"throughput {k}", size, batch, prec, m / (n / batch) * 1e3, math_nan(),
-                        len(ts[k]), rates[k], "samples/s", f"{what}; {n} samples a round, wide recipe"))
-    rows.append(Row("training", "throughput new/old", size, batch, prec, math_nan(), math_nan(), len(ts["old"]),
-                    rates["new"] / rates["old"], "ratio", "samples/s of the campaign over the rounds' (target 2.0)"))
+        b = 2 * batch if k.startswith("procs batch") else batch
+        rows.append(Row("training", f"throughput {k}", size, b, prec, m / (n / b) * 1e3, math_nan(),
+                        len(ts[k]), rates[k], "samples/s", f"{notes[k]}; {n} samples a round, wide recipe"))
+    for k in cases:
+        if k != "old":
+            b = 2 * batch if k.startswith("procs batch") else batch
+            rows.append(Row("training", f"throughput {k}/old", size, b, prec, math_nan(), math_nan(),
+                            len(ts["old"]), rates[k] / rates["old"], "ratio",
+                            "samples/s over the rounds' (target 2.0)"))
+
+
+class _ThroughputReplica:
+    """The throughput row's training process (every rank): the recipe's model and augmented samples."""
+
+    def __init__(self, spec: dict) -> None:
+        from data.samples.dataset import CornerDataset
+        from utils.builders import data_config
+        from utils.config import Config
+
+        self.ds = CornerDataset(Path(spec["data"]) / "train_dataset", data_config(Config.of(**spec["cfg"]), train=True))
+        self.ds.set_epoch(1)
+        self.precision = spec["precision"]
+        self.module = build_model({**FULL_MODEL, "features": spec["features"]}, 3).to(
+            memory_format=torch.channels_last).train()
+        self.model = (torch.nn.parallel.DistributedDataParallel(self.module, gradient_as_bucket_view=True)
+                      if torch.distributed.is_initialized() else self.module)
+        self.opt = torch.optim.RMSprop(self.model.parameters(), lr=1e-4)
+
+    def step(self, chunk: int, epoch: int, lr: float, indices: list[int]) -> float:
+        from data.samples.dataset import collate
+        from utils.training.campaign import train_step
+
+        return train_step(self.model, self.opt, collate([self.ds[i] for i in indices]), torch.channels_last,
+                          self.precision)
+
+
+def _throughput_replica(spec: dict) -> _ThroughputReplica:
+    return _ThroughputReplica(spec)
 
 
 def bench_peaks(args, rows: list[Row]) -> None:

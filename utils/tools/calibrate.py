@@ -140,11 +140,13 @@ def main(argv: list[str] | None = None) -> int:
             xx, yy, pp = peaks_of(col.evaluator, folder / "val_dataset", gb.row_selection(row, folder)[0], record)
             raw = xx[:, 0]
             rows.append({"row": row.key, "peaks": len(yy), "ece": cal.expected_calibration_error(pp, yy),
+                         "ece_floor": cal.ece_floor(pp),
                          "ece_raw_value": cal.expected_calibration_error(np.clip(raw, 0, 1), yy)})
             pooled_p.append(pp)
             pooled_y.append(yy)
-            print(f"calibrate: benchmark {row.key}: ECE {rows[-1]['ece']:.3f} ({len(yy)} peaks; the raw peak value "
-                  f"as p: {rows[-1]['ece_raw_value']:.3f})", flush=True)
+            print(f"calibrate: benchmark {row.key}: ECE {rows[-1]['ece']:.3f} ({len(yy)} peaks; a perfect p would "
+                  f"measure {rows[-1]['ece_floor']:.3f}; the raw peak value as p: {rows[-1]['ece_raw_value']:.3f})",
+                  flush=True)
         default = None
         if (Path(args.data_dir) / "val_dataset").is_dir():
             _, yy, pp = peaks_of(col.evaluator, Path(args.data_dir) / "val_dataset", None, record)
@@ -159,8 +161,10 @@ def main(argv: list[str] | None = None) -> int:
                   "calibration": record, "benchmark": rows, "default_split": default, "reliability": bins,
                   "benchmark_pooled_ece": pooled}
         atomic_write_bytes(results / "calibration.json", (json.dumps(report, indent=1) + "\n").encode())
-        lines = ["| benchmark row | peaks | ECE (calibrated p) | ECE (raw peak value as p) |", "|---|---|---|---|"]
-        lines += [f"| {r['row']} | {r['peaks']} | {r['ece']:.3f} | {r['ece_raw_value']:.3f} |" for r in rows]
+        lines = ["| benchmark row | peaks | ECE (calibrated p) | ECE a perfect p would measure | ECE (raw peak value "
+                 "as p) |", "|---|---|---|---|---|"]
+        lines += [f"| {r['row']} | {r['peaks']} | {r['ece']:.3f} | {r['ece_floor']:.3f} | {r['ece_raw_value']:.3f} |"
+                  for r in rows]
         md = (f"# Peak calibration\n\n`{report['command']}`\n\nFitted on {record['peaks']} peaks of "
               f"{record['fitted_on']}; weights {', '.join(f'{n} {v:.3f}' for n, v in zip(cal.FEATURES, w))}, intercept "
               f"{b:.3f}. Measured on "

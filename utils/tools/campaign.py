@@ -216,31 +216,110 @@ class Stop(Exception):
     pass
 
 
+class Replica:
+    """One training process's model, optimizer and data (every rank holds one): it trains on the share of a step
+    it is given. In a group (``--procs``) the model is wrapped in DistributedDataParallel, which starts every rank
+    from rank 0's weights and averages the gradients."""
+
+    def __init__(self, spec: dict) -> None:
+        from utils.builders import model_from_dict
+
+        self.settings = CampaignSettings.from_dict(spec["settings"])
+        self.work = Path(spec["work"])
+        self.data_config = spec["data_config"]
+        self.precision, self.mem = spec["precision"], spec["memory_format"]
+        model = model_from_dict(spec["model_config"])
+        if spec.get("weights") is not None:
+            model.load_state_dict(unpack(spec["weights"]))
+        self.module = model.to(memory_format=self.mem).train()
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            self.model = torch.nn.parallel.DistributedDataParallel(self.module, gradient_as_bucket_view=True)
+        else:
+            self.model = self.module
+        self.opt = torch.optim.RMSprop(self.model.parameters(), lr=self.settings.lr)
+        self._chunk, self._ds, self._parts = None, None, []
+
+    def dataset(self, chunk: int, epoch: int):
+        if chunk != self._chunk:
+            folders = [self.work / f"chunk{chunk:05d}" / name / "train_dataset"
+                       for name, _ in chunk_sets(self.settings, chunk)]
+            self._ds, self._parts = chunk_dataset(folders, {"data_config": self.data_config}, self.settings)
+            self._chunk = chunk
+        for p in self._parts:
+            p.set_epoch(epoch)
+        return self._ds
+
+    def step(self, chunk: int, epoch: int, lr: float, indices: list[int], batch: dict | None = None) -> float:
+        """One step on ``indices`` of the chunk (read here) or on a ``batch`` already collated."""
+        from data.samples.dataset import collate
+
+        if batch is None:
+            ds = self.dataset(chunk, epoch)
+            batch = collate([ds[i] for i in indices])
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        return train_step(self.model, self.opt, batch, self.mem, self.precision, self.settings.stack_loss)
+
+
+def _replica_of(spec: dict) -> Replica:  # the followers' constructor (module level: spawn pickles it by name)
+    return Replica(spec)
+
+
+def procs_of(args, settings: CampaignSettings) -> int:
+    procs = args.procs or cores()
+    # equal shares of 2 or more: the averaged gradient is then the whole batch's, and BatchNorm has two samples
+    if procs > 1 and (settings.batch_size % procs or settings.batch_size // procs < 2
+                      or settings.chunk_size % settings.batch_size):
+        raise CampaignError(f"--procs {procs}: each process takes an equal share of at least 2 samples of every "
+                            f"batch; this campaign's batch of {settings.batch_size} over chunks of "
+                            f"{settings.chunk_size} cannot be split {procs} ways (use --procs 1)")
+    if procs > 1 and args.workers:
+        raise CampaignError(f"--procs {procs} reads each process's samples in that process: give --workers 0")
+    return procs
+
+
 def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
     """Train until the run's time is used; returns the state (saved)."""
     from torch.utils.data import DataLoader
 
     from data.samples.dataset import collate
-    from utils.builders import model_from_dict
     from utils.runtime import memory_format, resolve_precision
+    from utils.training.ranks import Ranks
 
     settings = CampaignSettings.from_dict(state["settings"])
-    cpu0 = cpu_seconds()
+    procs = procs_of(args, settings)
     device = torch.device("cpu")
     precision = resolve_precision(args.precision, device)
     mem = torch.channels_last if args.channels_last else memory_format(precision, device)
-    model = model_from_dict(state["model_config"])
-    model.load_state_dict(unpack(state["weights"]))
-    model = model.to(memory_format=mem).train()
+    threads = torch.get_num_threads()
+    spec = {"settings": state["settings"], "work": str(Path(args.work)), "data_config": state["data_config"],
+            "precision": precision, "memory_format": mem, "model_config": state["model_config"]}
+    group = None
+    if procs > 1:
+        torch.set_num_threads(1)  # one thread a process: they meet once a step, where threads meet every layer
+        group = Ranks(procs, settings.batch_size, _replica_of, spec)
+    cpu0 = cpu_seconds()
+
+    def cpu_now() -> float:
+        return cpu_seconds() + (group.live_cpu() if group else 0.0)
+
+    try:
+        replica = Replica({**spec, "weights": state["weights"]})
+    except BaseException:
+        if group:
+            group.close()
+        raise
+    model = replica.module
     ema = {k: v.float() if v.is_floating_point() else v.clone() for k, v in unpack(state["ema"]).items()}
-    opt = torch.optim.RMSprop(model.parameters(), lr=settings.lr)
     pos = Position(**state["position"])
     budget = args.minutes * 60.0 - float(state.get("last_eval_s", EVAL_RESERVE_S)) * (1.0 if args.evaluate else 0.0)
+    how = f"{procs} processes of 1 thread" if group else f"{threads} threads"
     run = {"start": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine(), "threads":
-           torch.get_num_threads(), "precision": precision, "samples": 0, "steps": 0, "from": vars(pos)}
+           procs if group else threads, "procs": procs, "precision": precision, "samples": 0, "steps": 0,
+           "from": vars(pos)}
     print(f"campaign: run from chunk {pos.chunk} pass {pos.pass_} sample {pos.offset}, {total_samples(state):,} "
-          f"samples and {total_core_hours(state):.2f} core-hours so far; {torch.get_num_threads()} threads, "
-          f"precision {precision}, {args.minutes:g} min", flush=True)
+          f"samples and {total_core_hours(state):.2f} core-hours so far; {how}, precision {precision}, "
+          f"{args.minutes:g} min", flush=True)
     stopping = {"why": ""}
 
     def on_signal(signum, _frame):
@@ -257,33 +336,38 @@ def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
             if not ready and time.time() - t0 + float(state.get("last_gen_s", 0.0)) + 60 > budget:
                 break
             t_gen = time.time()
-            folders = ensure_chunk(Path(args.work), settings, pos.chunk, workers=cores())
+            ensure_chunk(Path(args.work), settings, pos.chunk, workers=cores())
             if not ready:  # the estimate the check above uses next time
                 state["last_gen_s"] = time.time() - t_gen
             drop_chunks_before(Path(args.work), pos.chunk)
-            ds, parts = chunk_dataset(folders, state, settings)
+            ds = replica.dataset(pos.chunk, pos.epoch(settings.passes))
             if len(ds) != settings.chunk_size:
                 raise CampaignError(f"chunk {pos.chunk} holds {len(ds)} samples, not {settings.chunk_size}")
-            for p in parts:
-                p.set_epoch(pos.epoch(settings.passes))
             order = next_batch(pos, settings.chunk_size, settings.chunk_size, settings.seed)
-            # spawn: a forked worker inherits the locks of OpenCV's and OpenMP's thread pools (see the generator)
-            loader = DataLoader(torch.utils.data.Subset(ds, order), batch_size=settings.batch_size,
-                                num_workers=args.workers, collate_fn=collate,
-                                prefetch_factor=4 if args.workers else None,
-                                multiprocessing_context="spawn" if args.workers else None)
+            chunk, epoch = pos.chunk, pos.epoch(settings.passes)
+            if group:  # each process reads its own share of a batch
+                steps = ((idx, None) for idx in (order[i:i + settings.batch_size]
+                                                 for i in range(0, len(order), settings.batch_size)))
+            else:
+                # spawn: a forked worker inherits the locks of OpenCV's and OpenMP's thread pools (see the generator)
+                loader = DataLoader(torch.utils.data.Subset(ds, order), batch_size=settings.batch_size,
+                                    num_workers=args.workers, collate_fn=collate,
+                                    prefetch_factor=4 if args.workers else None,
+                                    multiprocessing_context="spawn" if args.workers else None)
+                steps = ((None, b) for b in loader)
             this = (pos.chunk, pos.pass_)
             t_log = time.time()  # the rate of a loss line counts training steps only, not generation
-            for batch in loader:
+            for idx, batch in steps:
                 lr = warmup_lr(step_in_run, settings.lr)
-                for g in opt.param_groups:
-                    g["lr"] = lr
                 try:
-                    loss = train_step(model, opt, batch, mem, precision, settings.stack_loss)
+                    if group:
+                        loss = group.step(replica, chunk, epoch, lr, idx)
+                    else:
+                        loss = replica.step(chunk, epoch, lr, [], batch)
                 except FloatingPointError as e:
                     raise FloatingPointError(f"campaign: {e} at step {state['step']}") from e
                 ema_update(ema, model, settings.ema_decay)
-                n = batch["image"].shape[0]
+                n = len(idx) if group else batch["image"].shape[0]
                 pos = pos.advance(n, settings.chunk_size, settings.passes)
                 state["step"] += 1
                 state["samples_seen"] += n
@@ -300,8 +384,10 @@ def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
                     state.setdefault("loss_log", []).append([int(state["step"]), float(np.mean(losses))])
                     losses = []
                 if time.time() - last_save > args.save_every * 60:
-                    _account(state, run, pos, cpu0)
-                    cpu0 = cpu_seconds()
+                    if group:
+                        group.sync_cpu()
+                    _account(state, run, pos, cpu0, cpu_now())
+                    cpu0 = cpu_now()
                     save_state(state_path, state, model, ema)
                     last_save = time.time()
                 if args.max_steps and step_in_run >= args.max_steps:
@@ -313,7 +399,12 @@ def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        _account(state, run, pos, cpu0)
+        if group:
+            # joined, the followers' whole time is among the finished children's; cpu0 holds what the last sync
+            # reported of it, so the difference counts the rest once
+            group.close()
+            torch.set_num_threads(threads)
+        _account(state, run, pos, cpu0, cpu_now())
         run["end"] = datetime.datetime.now().isoformat(timespec="seconds")
         run["to"] = vars(pos)
         state["runs"].append(run)
@@ -326,8 +417,8 @@ def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
     return state
 
 
-def _account(state: dict, run: dict, pos: Position, cpu0: float) -> None:
-    used = cpu_seconds() - cpu0
+def _account(state: dict, run: dict, pos: Position, cpu0: float, cpu1: float) -> None:
+    used = cpu1 - cpu0
     state["cpu_seconds"] = float(state["cpu_seconds"]) + used
     run["cpu_seconds"] = run.get("cpu_seconds", 0.0) + used
     state["position"] = vars(pos)
@@ -520,6 +611,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--data_dir", default=str(ROOT / "data"), help="default dataset: its val split is scored")
     ap.add_argument("--curve", default=str(DEFAULT_CURVE), help="curve.csv to append to (curve.png beside it)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: every core the machine lends)")
+    ap.add_argument("--procs", type=int, default=1,
+                    help="training processes of one thread each, averaging their gradients (0: one per core); 1: "
+                         "one process of --threads threads")
     ap.add_argument("--workers", type=int, default=1,
                     help="data loader processes (0: in the training process; 1 overlaps loading with the maths)")
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),

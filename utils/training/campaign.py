@@ -148,9 +148,15 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, 
     with autocast(precision, torch.device("cpu")):
         outputs = model(x)
     loss = heatmap_loss(outputs, batch["target"], stack_loss)
-    if not torch.isfinite(loss):
-        raise FloatingPointError(f"training loss became {loss.item()}")
+    value = loss.detach().float().clone()
+    if isinstance(model, torch.nn.parallel.DistributedDataParallel):
+        # every rank must take the same branch (a rank that raised would leave the others waiting in backward),
+        # and the loss worth logging is the whole batch's
+        torch.distributed.all_reduce(value)
+        value /= torch.distributed.get_world_size()
+    if not torch.isfinite(value):
+        raise FloatingPointError(f"training loss became {value.item()}")
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
-    return loss.item()
+    return value.item()

@@ -71,3 +71,14 @@ def test_a_fitted_record_predicts_what_it_was_fitted_on():
     assert cal.expected_calibration_error(np.full(len(y), 0.9), y) > 0.3  # an uncalibrated constant is not
     with pytest.raises(ValueError):
         cal.probability({**rec, "features": ["value"]}, [0.5])
+
+
+def test_ece_floor_is_the_error_of_labels_drawn_from_p():
+    # p in {0, 1}: the drawn labels equal p, nothing to err on; one peak at 0.5: its label is 0 or 1, an error of 0.5
+    assert cal.ece_floor(np.array([0.0, 1.0, 1.0])) == 0.0
+    assert cal.ece_floor(np.array([0.5])) == pytest.approx(0.5)
+    # two peaks at 0.5 share a bin: the frequency is 0, 0.5 or 1 with chances 1/4, 1/2, 1/4 -> expected error 1/4
+    assert cal.ece_floor(np.array([0.5, 0.5]), draws=4000) == pytest.approx(0.25, abs=0.02)
+    # the floor falls with the number of peaks
+    assert cal.ece_floor(np.full(1000, 0.3)) < cal.ece_floor(np.full(10, 0.3)) / 5
+    assert math.isnan(cal.ece_floor(np.array([])))

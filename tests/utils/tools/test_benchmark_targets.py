@@ -114,9 +114,16 @@ def test_throughput_rows_compare_both_settings_on_the_same_samples() -> None:
     with tempfile.TemporaryDirectory() as td:
         bm.bench_throughput(argparse.Namespace(throughput_samples=4, throughput_rounds=1), rows, Path(td))
     by = {r.case: r for r in rows}
-    assert set(by) == {"throughput old", "throughput new", "throughput new/old"}
-    old, new = by["throughput old"], by["throughput new"]
-    assert old.unit == new.unit == "samples/s" and old.value > 0 and new.value > 0
-    assert by["throughput new/old"].value == new.value / old.value
+    cases = ["threads"] + (["procs", "procs batch 8"] if bm.os.cpu_count() and len(bm.os.sched_getaffinity(0)) == 2
+                           else [])
+    assert set(by) >= {"throughput old", *(f"throughput {c}" for c in cases), *(f"throughput {c}/old" for c in cases)}
+    old = by["throughput old"]
+    assert old.unit == "samples/s" and old.value > 0
+    for c in cases:
+        new = by[f"throughput {c}"]
+        assert new.unit == "samples/s" and new.value > 0
+        assert by[f"throughput {c}/old"].value == new.value / old.value
+    if "procs batch 8" in cases:
+        assert by["throughput procs batch 8"].batch == 8 and by["throughput procs"].batch == 4
     # a step's milliseconds and the samples per second describe the same timing (4 samples, batch 4: one step)
     assert abs(old.median_ms / 1e3 - 4 / old.value) < 1e-6

@@ -223,3 +223,42 @@ def test_a_campaign_on_tips_trains_on_them_and_says_so_in_its_checkpoints(tmp_pa
     dc = torch.load(out, weights_only=True)["data_config"]
     assert dc["target"] == "tip" and checkpoint_tape_mm(dc) == 0.0  # evaluated: peaks move inward to the labels
     assert cp.main(_args(tmp_path, "--minutes", "30", "--max_steps", "1", "--target", "label")) == 2
+
+
+def test_two_processes_walk_the_same_stream(tmp_path, init) -> None:
+    from data.samples.dataset import collate
+    from utils.training.campaign import CampaignSettings, Position, next_batch
+    from utils.training.epoch import heatmap_loss
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    fp32 = ("--precision", "fp32")
+    assert cp.main(_args(one, "--init", str(init), "--minutes", "30", "--max_steps", "5", *NEW, *fp32)) == 0
+    assert cp.main(_args(two, "--init", str(init), "--minutes", "30", "--max_steps", "5", "--procs", "2", *NEW,
+                         *fp32)) == 0
+    s1, s2 = _state(one), _state(two)
+    assert (s2["samples_seen"], s2["step"], s2["position"]) == (s1["samples_seen"], s1["step"], s1["position"])
+    assert s2["runs"][-1]["procs"] == 2 and s2["cpu_seconds"] > 0
+    # the first step's loss is the mean of the two halves' losses, each half normalised by its own BatchNorm
+    # statistics: so each process read its own half of the same batch, augmented as the single process's was
+    three = tmp_path / "three"
+    assert cp.main(_args(three, "--init", str(init), "--minutes", "30", "--max_steps", "1", "--procs", "2", *NEW,
+                         *fp32)) == 0
+    s3 = _state(three)
+    settings = CampaignSettings.from_dict(s3["settings"])
+    folders = [three / "work" / "chunk00000" / name / "train_dataset" for name, _ in cp.chunk_sets(settings, 0)]
+    ds, parts = cp.chunk_dataset(folders, s3, settings)
+    for p in parts:
+        p.set_epoch(0)
+    idx = next_batch(Position(), settings.chunk_size, settings.batch_size, settings.seed)
+    model = cp._model_of(cp.new_state(str(init), settings)).to(memory_format=torch.channels_last).train()
+    with torch.no_grad():
+        halves = [collate([ds[i] for i in part]) for part in (idx[:2], idx[2:])]
+        losses = [heatmap_loss(model(b["image"].contiguous(memory_format=torch.channels_last)), b["target"]).item()
+                  for b in halves]
+    assert s3["loss_log"][0][1] == pytest.approx(sum(losses) / 2, rel=1e-4)
+
+
+def test_procs_that_cannot_split_the_batch_are_refused(tmp_path, init, capsys) -> None:
+    argv = _args(tmp_path, "--init", str(init), "--minutes", "30", "--max_steps", "1", "--procs", "3", *NEW)
+    assert cp.main(argv) == 2
+    assert "cannot be split 3 ways" in capsys.readouterr().err
