@@ -171,19 +171,22 @@ def chunk_ready(work: Path, settings: CampaignSettings, chunk: int) -> bool:
     return all(_complete(work / f"chunk{chunk:05d}" / name, params) for name, params in chunk_sets(settings, chunk))
 
 
+def chunk_folders(work: Path, settings: CampaignSettings, chunk: int) -> list[Path]:
+    """The training folders of a chunk's sets, whether generated yet or not."""
+    return [work / f"chunk{chunk:05d}" / name / "train_dataset" for name, _ in chunk_sets(settings, chunk)]
+
+
 def ensure_chunk(work: Path, settings: CampaignSettings, chunk: int, workers: int) -> list[Path]:
     """The training folders of a chunk, generated now where they are not complete (an interrupted set resumes)."""
     from data.synthetic.generate import STATE_DIR, generate
 
-    folders = []
     for name, params in chunk_sets(settings, chunk):
         folder = work / f"chunk{chunk:05d}" / name
         if not _complete(folder, params):
             resume = (folder / STATE_DIR / "run.json").is_file()
             print(f"campaign: generating chunk {chunk} {name} ({params.num} samples, seed {params.seed})", flush=True)
             generate(folder, params, workers=workers, force=not resume, resume=resume, progress=False)
-        folders.append(folder / "train_dataset")
-    return folders
+    return chunk_folders(work, settings, chunk)
 
 
 def drop_chunks_before(work: Path, chunk: int) -> None:
@@ -241,9 +244,8 @@ class Replica:
 
     def dataset(self, chunk: int, epoch: int):
         if chunk != self._chunk:
-            folders = [self.work / f"chunk{chunk:05d}" / name / "train_dataset"
-                       for name, _ in chunk_sets(self.settings, chunk)]
-            self._ds, self._parts = chunk_dataset(folders, {"data_config": self.data_config}, self.settings)
+            self._ds, self._parts = chunk_dataset(chunk_folders(self.work, self.settings, chunk),
+                                                  {"data_config": self.data_config}, self.settings)
             self._chunk = chunk
         for p in self._parts:
             p.set_epoch(epoch)
@@ -340,11 +342,11 @@ def train_run(args, state: dict, state_path: Path, t0: float) -> dict:
             if not ready:  # the estimate the check above uses next time
                 state["last_gen_s"] = time.time() - t_gen
             drop_chunks_before(Path(args.work), pos.chunk)
-            ds = replica.dataset(pos.chunk, pos.epoch(settings.passes))
-            if len(ds) != settings.chunk_size:
-                raise CampaignError(f"chunk {pos.chunk} holds {len(ds)} samples, not {settings.chunk_size}")
-            order = next_batch(pos, settings.chunk_size, settings.chunk_size, settings.seed)
             chunk, epoch = pos.chunk, pos.epoch(settings.passes)
+            ds = replica.dataset(chunk, epoch)
+            if len(ds) != settings.chunk_size:
+                raise CampaignError(f"chunk {chunk} holds {len(ds)} samples, not {settings.chunk_size}")
+            order = next_batch(pos, settings.chunk_size, settings.chunk_size, settings.seed)
             if group:  # each process reads its own share of a batch
                 steps = ((idx, None) for idx in (order[i:i + settings.batch_size]
                                                  for i in range(0, len(order), settings.batch_size)))
